@@ -1,0 +1,69 @@
+"""The ``softsense`` command: one entry point, one subcommand per job.
+
+Each subcommand lives in the subpackage whose work it does and is imported only when it is
+run (so ``softsense live`` never imports training code). A subcommand module provides
+``configure(parser)`` and ``run(args) -> int``.
+
+Errors a user can cause are :class:`softsense.errors.SoftsenseError`: they print as one
+message and exit with code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+from collections.abc import Sequence
+
+from softsense import __version__
+from softsense.errors import SoftsenseError
+
+__all__ = ["main", "COMMANDS"]
+
+# name -> (module, one-line help)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "inspect": ("softsense.capture.commands", "describe capture files (Nexus CSV, C3D, HDF5, sensor logs)"),
+    "fit-shape": ("softsense.shape_commands", "turn marker trajectories into shape targets and report fit errors"),
+    "demo": ("softsense.demo", "run the main job on built-in defaults and write its report"),
+}
+
+
+def _build_parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.ArgumentParser]]:
+    parser = argparse.ArgumentParser(prog="softsense", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"softsense {__version__}")
+    parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    subs = {}
+    for name, (_, help_) in COMMANDS.items():
+        subs[name] = sub.add_parser(name, help=help_, description=help_)
+    return parser, subs
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser, subs = _build_parser()
+    # Configure only the chosen subcommand, so that importing one never imports the others.
+    chosen = next((a for a in argv if not a.startswith("-")), None)
+    module = None
+    if chosen in COMMANDS:
+        module = importlib.import_module(COMMANDS[chosen][0])
+        module.configure(subs[chosen])
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING - 10 * min(args.verbose, 2),
+                        format="%(levelname)s %(name)s: %(message)s")
+    if module is None:
+        parser.print_help()
+        return 0 if not argv else 2
+    try:
+        return int(module.run(args) or 0)
+    except SoftsenseError as exc:
+        print(f"softsense {chosen}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"softsense {chosen}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
