@@ -1,8 +1,9 @@
 """The ``softsense`` command: one entry point, one subcommand per job.
 
 Each subcommand lives in the subpackage whose work it does and is imported only when it is
-run (so ``softsense live`` never imports training code). A subcommand module provides
-``configure(parser)`` and ``run(args) -> int``.
+run (so ``softsense live`` never imports training code). A registry entry ``"module"`` names
+a module with ``configure(parser)`` and ``run(args) -> int``; ``"module:name"`` names a module
+holding several commands as ``configure_<name>(parser)`` and ``run_<name>(args) -> int``.
 
 Errors a user can cause are :class:`softsense.errors.SoftsenseError`: they print as one
 message and exit with code 2.
@@ -21,12 +22,21 @@ from softsense.errors import SoftsenseError
 
 __all__ = ["main", "COMMANDS"]
 
-# name -> (module, one-line help)
+# name -> ("module" or "module:function-suffix", one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
-    "inspect": ("softsense.capture.commands", "describe capture files (Nexus CSV, C3D, HDF5, sensor logs)"),
-    "fit-shape": ("softsense.shape_commands", "turn marker trajectories into shape targets and report fit errors"),
+    "inspect": ("softsense.capture.commands:inspect", "describe capture files (Nexus CSV, C3D, HDF5, sensor logs)"),
+    "fit-shape": ("softsense.shape_commands:fit_shape", "turn marker trajectories into shape targets, report fit errors"),
     "demo": ("softsense.demo", "run the main job on built-in defaults and write its report"),
 }
+
+
+def _resolve(target: str):
+    """(configure, run) callables of a registry entry."""
+    mod_name, _, suffix = target.partition(":")
+    mod = importlib.import_module(mod_name)
+    if suffix:
+        return getattr(mod, f"configure_{suffix}"), getattr(mod, f"run_{suffix}")
+    return mod.configure, mod.run
 
 
 def _build_parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.ArgumentParser]]:
@@ -45,18 +55,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser, subs = _build_parser()
     # Configure only the chosen subcommand, so that importing one never imports the others.
     chosen = next((a for a in argv if not a.startswith("-")), None)
-    module = None
+    run = None
     if chosen in COMMANDS:
-        module = importlib.import_module(COMMANDS[chosen][0])
-        module.configure(subs[chosen])
+        configure, run = _resolve(COMMANDS[chosen][0])
+        configure(subs[chosen])
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING - 10 * min(args.verbose, 2),
                         format="%(levelname)s %(name)s: %(message)s")
-    if module is None:
+    if run is None:
         parser.print_help()
         return 0 if not argv else 2
     try:
-        return int(module.run(args) or 0)
+        return int(run(args) or 0)
     except SoftsenseError as exc:
         print(f"softsense {chosen}: error: {exc}", file=sys.stderr)
         return 2

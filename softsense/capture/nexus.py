@@ -1,0 +1,538 @@
+"""Vicon Nexus CSV exports: the ``Devices`` and ``Trajectories`` sections.
+
+Layout of a section (what Nexus writes; every row may be padded with trailing commas)::
+
+    Trajectories                      <- title line (blank lines may precede it)
+    100                               <- rate, Hz
+    ,,S:M1,,,S:M2,,,                  <- marker names once every third column
+    Frame,Sub Frame,X,Y,Z,X,Y,Z       <- column names
+    ,,mm,mm,mm,mm,mm,mm               <- units (mm, cm or m)
+    1,0,44.16,-276.8,675.7,,,         <- data; an empty cell is a missing value (NaN)
+
+    Devices
+    2000                              <- analog rate, Hz
+    ,,Device A,,,Device B             <- device name over the first column of its group
+    Frame,Sub Frame,ch1,ch2,ch3,ch4   <- channel names
+    ,,V,V,V,V                         <- units
+    1,0,...                           <- Sub Frame 0..k-1 under each Frame (k = analog/frame rate)
+
+Both sections may sit in one file (Nexus writes Devices, a blank line, then Trajectories) or in
+two files. Frame ``f`` / Sub Frame ``s`` is at ``(f - 1) / frame_rate + s / analog_rate`` on the
+capture clock, where ``frame_rate`` is the Trajectories rate (for a Devices-only file it is
+inferred as ``analog_rate / k``).
+
+The CSV has no room for metadata: :func:`write_nexus` writes it to a sidecar
+``<file>.softsense.json`` beside each CSV, and :func:`read_nexus` reads it back when present.
+
+Reading is vectorised: lines are split once and numeric blocks are parsed with numpy's C
+parser in chunks (a Python scan runs only to locate the cell of a parse error).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import logging
+import math
+import re
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from softsense import __version__
+from softsense._io import atomic_open
+from softsense.capture.types import Analogs, Capture, Markers
+from softsense.errors import FormatError
+from softsense.provenance import to_json
+
+__all__ = ["read_nexus", "write_nexus", "sidecar_path", "nexus_sections", "SECTION_TITLES"]
+
+log = logging.getLogger(__name__)
+
+#: Section titles Nexus writes; only Devices and Trajectories are read, the others are skipped.
+SECTION_TITLES = ("Devices", "Trajectories", "Model Outputs", "Joints", "Segments", "Events")
+
+_UNIT_SCALE = {"mm": 1e-3, "cm": 1e-2, "m": 1.0}
+_CHUNK = 200_000
+_SIDECAR_FORMAT = "softsense-nexus-sidecar"
+
+
+def sidecar_path(path: str | Path) -> Path:
+    """The metadata sidecar of a CSV: ``<file>.softsense.json`` beside it."""
+    p = Path(path)
+    return p.with_name(p.name + ".softsense.json")
+
+
+# --------------------------------------------------------------------------- reading
+
+
+class _Section(NamedTuple):
+    title: str
+    title_line: int  # 0-based index into lines
+    end: int  # 0-based index one past the section's last line
+
+
+def _read_lines(path: Path) -> list[str]:
+    try:
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise FormatError(path, f"cannot read file: {exc.strerror or exc}") from exc
+    try:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError:
+        text = raw.decode("latin-1")
+    # splitlines also splits on \x0b, \x1c ... which a CSV never contains legitimately;
+    # split on \n only so that line numbers match what an editor shows.
+    lines = text.split("\n")
+    if lines and lines[-1] == "":
+        lines.pop()
+    return [ln[:-1] if ln.endswith("\r") else ln for ln in lines]
+
+
+def _cells(line: str) -> list[str]:
+    return [c.strip() for c in line.split(",")]
+
+
+def _is_blank(line: str) -> bool:
+    return line.replace(",", "").strip() == ""
+
+
+def _title_of(line: str) -> str | None:
+    cells = _cells(line)
+    if cells and cells[0] in SECTION_TITLES and all(c == "" for c in cells[1:]):
+        return cells[0]
+    return None
+
+
+def _find_sections(lines: list[str]) -> list[_Section]:
+    starts = [(i, t) for i, ln in enumerate(lines) if (t := _title_of(ln)) is not None]
+    out = []
+    for k, (i, title) in enumerate(starts):
+        stop = starts[k + 1][0] if k + 1 < len(starts) else len(lines)
+        end = i + 1
+        # A section ends at its first blank line after the header, or at the next title.
+        while end < stop and not (end > i + 1 and _is_blank(lines[end])):
+            end += 1
+        out.append(_Section(title, i, end))
+    return out
+
+
+def nexus_sections(path: str | Path) -> list[str]:
+    """Titles of the sections found in a Nexus CSV, in file order (no data is parsed)."""
+    return [s.title for s in _find_sections(_read_lines(Path(path)))]
+
+
+def _header_rows(path: Path, lines: list[str], sec: _Section) -> tuple[float, list[str], list[str], list[str], int]:
+    """(rate, names row, column-name row, units row, first data line index)."""
+    i = sec.title_line
+    need = ("the sample rate in Hz", "the name row", "the 'Frame,Sub Frame,...' row", "the units row")
+    for k, what in enumerate(need, start=1):
+        if i + k >= sec.end:
+            raise FormatError(path, f"{sec.title} section is truncated: header ends after line {i + k}",
+                              line=i + k + 1, expected=what)
+    rate_cells = _cells(lines[i + 1])
+    try:
+        rate = float(rate_cells[0])
+    except ValueError:
+        rate = float("nan")
+    if not (math.isfinite(rate) and rate > 0) or any(rate_cells[1:]):
+        raise FormatError(path, f"bad {sec.title} rate {lines[i + 1][:40]!r}", line=i + 2,
+                          expected="a positive sample rate in Hz")
+    names, cols, units = _cells(lines[i + 2]), _cells(lines[i + 3]), _cells(lines[i + 4])
+    if len(cols) < 2 or cols[0] != "Frame" or cols[1] != "Sub Frame":
+        raise FormatError(path, f"bad {sec.title} column row {lines[i + 3][:40]!r}", line=i + 4,
+                          expected="'Frame,Sub Frame,...'")
+    if i + 5 >= sec.end:
+        raise FormatError(path, f"{sec.title} section is truncated: no data rows", line=i + 6,
+                          expected="a data row 'Frame,Sub Frame,...'")
+    return rate, names, cols, units, i + 5
+
+
+def _strip_trailing(cells: list[str]) -> list[str]:
+    n = len(cells)
+    while n and cells[n - 1] == "":
+        n -= 1
+    return cells[:n]
+
+
+def _slow_parse(path: Path, lines: Sequence[str], first_line: int, ncols: int) -> np.ndarray:
+    out = np.empty((len(lines), ncols))
+    for r, ln in enumerate(lines):
+        cells = ln.split(",")[:ncols]
+        for c, cell in enumerate(cells):
+            s = cell.strip()
+            if s == "":
+                out[r, c] = np.nan
+                continue
+            try:
+                out[r, c] = float(s)
+            except ValueError:
+                raise FormatError(path, f"non-numeric cell {s[:30]!r} in column {c + 1}",
+                                  line=first_line + r + 1, expected="a number or an empty cell") from None
+    return out
+
+
+def _fill_empty(t: str) -> str:
+    if ",," in t or t.startswith(",") or t.endswith(",") or "\n," in t or ",\n" in t:
+        t = t.replace(",,", ",nan,").replace(",,", ",nan,")
+        t = t.replace("\n,", "\nnan,").replace(",\n", ",nan\n")
+        if t.startswith(","):
+            t = "nan" + t
+        if t.endswith(","):
+            t = t + "nan"
+    return t
+
+
+def _parse_block(path: Path, lines: list[str], start: int, end: int, ncols: int, title: str) -> np.ndarray:
+    """Parse lines[start:end] as an (n, ncols) float64 block; empty cells -> NaN."""
+    block = lines[start:end]
+    counts = np.fromiter((ln.count(",") for ln in block), dtype=np.int64, count=len(block)) + 1
+    short = np.flatnonzero(counts < ncols)
+    if short.size:
+        r = int(short[0])
+        truncated = r == len(block) - 1 and end == len(lines)
+        what = "truncated: the last row is cut short" if truncated else "mismatched column count"
+        raise FormatError(path, f"{title}: {what} ({counts[r]} cells)", line=start + r + 1,
+                          expected=f"{ncols} cells")
+    for r in np.flatnonzero(counts > ncols):
+        r = int(r)
+        cells = block[r].split(",")
+        if any(c.strip() for c in cells[ncols:]):
+            raise FormatError(path, f"{title}: mismatched column count ({len(cells)} cells, extra cells not empty)",
+                              line=start + r + 1, expected=f"{ncols} cells")
+        block[r] = ",".join(cells[:ncols])
+    parts = []
+    for c0 in range(0, len(block), _CHUNK):
+        chunk = block[c0:c0 + _CHUNK]
+        text = _fill_empty("\n".join(chunk))
+        try:
+            arr = np.loadtxt(io.StringIO(text), delimiter=",", dtype=np.float64, comments=None, ndmin=2)
+            if arr.shape != (len(chunk), ncols):
+                raise ValueError("shape")
+        except ValueError:
+            arr = _slow_parse(path, chunk, start + c0, ncols)
+        parts.append(arr)
+    return np.concatenate(parts, axis=0) if len(parts) > 1 else parts[0]
+
+
+def _frame_columns(path: Path, data: np.ndarray, start: int, title: str) -> tuple[np.ndarray, np.ndarray]:
+    fs = data[:, :2]
+    bad = ~np.isfinite(fs) | (np.abs(fs) > 2.0**52) | (fs != np.round(fs))
+    if bad.any():
+        r, c = np.argwhere(bad)[0]
+        raise FormatError(path, f"{title}: bad {'Frame' if c == 0 else 'Sub Frame'} number",
+                          line=start + int(r) + 1, expected="an integer")
+    return fs[:, 0].astype(np.int64), fs[:, 1].astype(np.int64)
+
+
+def _check_numbering(path: Path, frame: np.ndarray, sub: np.ndarray, k: int, start: int, title: str) -> None:
+    n = len(frame)
+    idx = np.arange(n)
+    exp_sub = idx % k
+    exp_frame = frame[0] + idx // k
+    bad = np.flatnonzero((sub != exp_sub) | (frame != exp_frame))
+    if bad.size:
+        r = int(bad[0])
+        raise FormatError(path, f"{title}: inconsistent Frame/Sub Frame numbering "
+                                f"(found {frame[r]},{sub[r]})", line=start + r + 1,
+                          expected=f"Frame {exp_frame[r]}, Sub Frame {exp_sub[r]} ({k} sub frames per frame)")
+
+
+class _Traj(NamedTuple):
+    rate: float
+    first_frame: int
+    positions: np.ndarray
+    names: tuple[str, ...]
+
+
+class _Dev(NamedTuple):
+    rate: float
+    first_frame: int
+    subframes: int | None  # None when inferred from a single-row-per-frame ambiguity
+    samples: np.ndarray
+    channels: tuple[str, ...]
+    devices: tuple[str, ...]
+    units: tuple[str, ...]
+    frame: np.ndarray
+    sub: np.ndarray
+    data_line: int
+
+
+def _parse_trajectories(path: Path, lines: list[str], sec: _Section) -> _Traj:
+    rate, names, cols, units, d0 = _header_rows(path, lines, sec)
+    hdr = _strip_trailing(cols)[2:]
+    if not hdr or len(hdr) % 3 or any(hdr[j:j + 3] != ["X", "Y", "Z"] for j in range(0, len(hdr), 3)):
+        raise FormatError(path, "Trajectories: column row is not X,Y,Z per marker", line=sec.title_line + 4,
+                          expected="'Frame,Sub Frame,X,Y,Z,X,Y,Z,...'")
+    m = len(hdr) // 3
+    ncols = 2 + 3 * m
+    names = names + [""] * max(0, ncols - len(names))
+    if any(names[:2]) or any(names[ncols:]):
+        raise FormatError(path, "Trajectories: names outside the marker columns", line=sec.title_line + 3,
+                          expected="names only over the X columns")
+    mnames = []
+    for j in range(m):
+        c = 2 + 3 * j
+        if not names[c] or names[c + 1] or names[c + 2]:
+            raise FormatError(path, f"Trajectories: marker name missing or misplaced at column {c + 1}",
+                              line=sec.title_line + 3, expected="a 'Subject:Marker' name once every third column")
+        mnames.append(names[c])
+    if len(set(mnames)) != m:
+        raise FormatError(path, "Trajectories: duplicate marker names", line=sec.title_line + 3,
+                          expected="unique marker names")
+    units = units + [""] * max(0, ncols - len(units))
+    scale = np.empty(3 * m)
+    for c in range(2, ncols):
+        if units[c] not in _UNIT_SCALE:
+            raise FormatError(path, f"Trajectories: unknown unit {units[c][:20]!r} in column {c + 1}",
+                              line=sec.title_line + 5, expected="mm, cm or m")
+        scale[c - 2] = _UNIT_SCALE[units[c]]
+    data = _parse_block(path, lines, d0, sec.end, ncols, "Trajectories")
+    frame, sub = _frame_columns(path, data, d0, "Trajectories")
+    _check_numbering(path, frame, sub, 1, d0, "Trajectories")
+    pos = (data[:, 2:] * scale).reshape(len(data), m, 3)
+    return _Traj(rate, int(frame[0]), pos, tuple(mnames))
+
+
+def _parse_devices(path: Path, lines: list[str], sec: _Section, frame_rate: float | None) -> _Dev:
+    rate, names, cols, units, d0 = _header_rows(path, lines, sec)
+    chans = _strip_trailing(cols)[2:]
+    if not chans or any(c == "" for c in chans):
+        raise FormatError(path, "Devices: empty channel name", line=sec.title_line + 4,
+                          expected="a name for every channel column")
+    ncols = 2 + len(chans)
+    names = names + [""] * max(0, ncols - len(names))
+    if any(names[:2]) or any(names[ncols:]) or not names[2]:
+        raise FormatError(path, "Devices: device names do not fit the channel columns", line=sec.title_line + 3,
+                          expected="a device name over the first channel column of each device")
+    devices, cur = [], ""
+    for c in range(2, ncols):
+        cur = names[c] or cur
+        devices.append(cur)
+    units = units + [""] * max(0, ncols - len(units))
+    if any(units[:2]) or any(units[ncols:]):
+        raise FormatError(path, "Devices: units row does not fit the channel columns", line=sec.title_line + 5,
+                          expected=f"{len(chans)} units")
+    data = _parse_block(path, lines, d0, sec.end, ncols, "Devices")
+    frame, sub = _frame_columns(path, data, d0, "Devices")
+    if frame_rate is not None:
+        ratio = rate / frame_rate
+        k = int(round(ratio))
+        if k < 1 or abs(ratio - k) > 1e-6 * max(1.0, ratio):
+            raise FormatError(path, f"Devices rate {rate:g} Hz is not a multiple of the frame rate {frame_rate:g} Hz",
+                              line=sec.title_line + 2, expected="analog rate = frame rate x sub frames")
+    else:
+        k = int(sub.max()) + 1 if sub.min() >= 0 else 1
+    _check_numbering(path, frame, sub, k, d0, "Devices")
+    return _Dev(rate, int(frame[0]), k, data[:, 2:], tuple(chans), tuple(devices),
+                tuple(units[2:ncols]), frame, sub, d0)
+
+
+def _read_sidecar(path: Path) -> dict[str, Any] | None:
+    sc = sidecar_path(path)
+    if not sc.is_file():
+        return None
+    try:
+        obj = json.loads(sc.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise FormatError(sc, f"unreadable softsense sidecar: {exc}") from exc
+    if not isinstance(obj, dict) or obj.get("format") != _SIDECAR_FORMAT or not isinstance(obj.get("metadata"), dict):
+        raise FormatError(sc, "not a softsense sidecar", expected=f'{{"format": "{_SIDECAR_FORMAT}", "metadata": {{...}}}}')
+    return obj["metadata"]
+
+
+def read_nexus(path: str | Path | Sequence[str | Path], *, require: str = "any") -> Capture:
+    """Read a Vicon Nexus CSV export (one file, or a markers file and a devices file).
+
+    Parameters
+    ----------
+    path : one CSV holding Devices and/or Trajectories, or a pair of CSVs (either order)
+        holding one section each
+    require : ``"any"`` (at least one of the two sections), ``"markers"``, ``"analogs"`` or
+        ``"both"``: a required section that is absent raises :class:`FormatError`
+
+    Returns
+    -------
+    Capture with ``markers.positions (T, M, 3) float64, metres, lab frame, NaN = missing``
+    (``first_frame`` from the first Frame number) and ``analogs.samples (T_a, C) float64``
+    in the file's units, ``t0 = (first_frame - 1) / frame_rate``. Metadata comes from the
+    sidecar ``<file>.softsense.json`` where present; ``source`` is the path(s) read.
+
+    Raises
+    ------
+    FormatError : with file, 1-based line and what was expected, for a truncated file,
+        a non-numeric cell, a missing required section, a mismatched column count or
+        inconsistent Frame/Sub Frame numbering.
+    """
+    if require not in ("any", "markers", "analogs", "both"):
+        raise ValueError(f"require must be any|markers|analogs|both, not {require!r}")
+    paths = [Path(path)] if isinstance(path, (str, Path)) else [Path(p) for p in path]
+    if not 1 <= len(paths) <= 2:
+        raise ValueError("read_nexus takes one path or two")
+    found: list[tuple[Path, list[str], _Section]] = []
+    for p in paths:
+        lines = _read_lines(p)
+        secs = [s for s in _find_sections(lines) if s.title in ("Devices", "Trajectories")]
+        if not secs:
+            raise FormatError(p, "no Trajectories or Devices section", line=1,
+                              expected="a title line 'Trajectories' or 'Devices'")
+        found.extend((p, lines, s) for s in secs)
+    traj = [f for f in found if f[2].title == "Trajectories"]
+    devs = [f for f in found if f[2].title == "Devices"]
+    for lst, title in ((traj, "Trajectories"), (devs, "Devices")):
+        if len(lst) > 1:
+            p, _, s = lst[1]
+            raise FormatError(p, f"a second {title} section", line=s.title_line + 1,
+                              expected=f"one {title} section per capture")
+    wanted = {"markers": (traj,), "analogs": (devs,), "both": (traj, devs), "any": ()}[require]
+    for lst in wanted:
+        if not lst:
+            title = "Trajectories" if lst is traj else "Devices"
+            raise FormatError(paths[0], f"missing {title} section", expected=f"a '{title}' title line")
+    markers = analogs = None
+    frame_rate = None
+    if traj:
+        p, lines, s = traj[0]
+        t = _parse_trajectories(p, lines, s)
+        try:
+            markers = Markers(t.positions, t.names, t.rate, t.first_frame)
+        except ValueError as exc:
+            raise FormatError(p, f"Trajectories: {exc}", line=s.title_line + 1) from exc
+        frame_rate = t.rate
+    if devs:
+        p, lines, s = devs[0]
+        d = _parse_devices(p, lines, s, frame_rate)
+        fr = frame_rate if frame_rate is not None else d.rate / d.subframes
+        try:
+            analogs = Analogs(d.samples, d.channels, d.devices, d.units, d.rate, (d.first_frame - 1) / fr)
+        except ValueError as exc:
+            raise FormatError(p, f"Devices: {exc}", line=s.title_line + 1) from exc
+    metadata: dict[str, Any] = {}
+    for p in paths:
+        md = _read_sidecar(p)
+        if md:
+            metadata.update(md)
+    source = str(paths[0]) if len(paths) == 1 else ";".join(str(p) for p in paths)
+    return Capture(markers=markers, analogs=analogs, metadata=metadata, source=source)
+
+
+# --------------------------------------------------------------------------- writing
+
+
+def _fmt_rows(first_cols: np.ndarray, values: np.ndarray, fmt_value: str, newline: str) -> str:
+    """Rows ``Frame,Sub Frame,v1,...``; NaN values become empty cells."""
+    n, c = values.shape
+    fmt = "%d,%d" + ("," + fmt_value) * c
+    both = np.concatenate([first_cols.astype(np.float64), values], axis=1)
+    text = newline.join(fmt % tuple(row) for row in both.tolist())
+    if np.isnan(values).any():
+        text = re.sub(r"(?<![A-Za-z])nan(?![A-Za-z])", "", text)
+    return text
+
+
+def _section_devices(analogs: Analogs, frame_rate: float, newline: str) -> str:
+    ratio = analogs.rate / frame_rate
+    k = int(round(ratio))
+    if k < 1 or abs(ratio - k) > 1e-9 * ratio:
+        raise ValueError(f"analog rate {analogs.rate:g} Hz is not an integer multiple of the frame rate {frame_rate:g} Hz")
+    f0 = analogs.t0 * frame_rate + 1
+    if abs(f0 - round(f0)) > 1e-6:
+        raise ValueError(f"analog t0 {analogs.t0!r} s is not on the frame grid of {frame_rate:g} Hz")
+    f0 = int(round(f0))
+    c = analogs.n_channels
+    width = 2 + c
+    names_row = ["", ""]
+    prev = None
+    for dev in analogs.devices:
+        names_row.append(dev if dev != prev else "")
+        prev = dev
+    for label, seq in (("channel", analogs.channels), ("device", analogs.devices), ("unit", analogs.units)):
+        if any(("," in s) or ("\n" in s) or ("\r" in s) for s in seq):
+            raise ValueError(f"a {label} name contains a comma or newline: {seq}")
+    if any(ch.strip() != ch or not ch for ch in analogs.channels):
+        raise ValueError("channel names must be non-empty without surrounding spaces")
+    idx = np.arange(analogs.n_samples)
+    fs = np.stack([f0 + idx // k, idx % k], axis=1)
+    head = [
+        "Devices" + "," * (width - 1),
+        f"{analogs.rate:.12g}" + "," * (width - 1),
+        ",".join(names_row),
+        "Frame,Sub Frame," + ",".join(analogs.channels),
+        ",," + ",".join(analogs.units),
+    ]
+    return newline.join(head) + newline + _fmt_rows(fs, analogs.samples, "%.9g", newline) + newline
+
+
+def _section_trajectories(markers: Markers, newline: str) -> str:
+    m = len(markers.names)
+    width = 2 + 3 * m
+    if any(("," in s) or ("\n" in s) or ("\r" in s) or s.strip() != s or not s for s in markers.names):
+        raise ValueError("marker names must be non-empty, without commas, newlines or surrounding spaces")
+    head = [
+        "Trajectories" + "," * (width - 1),
+        f"{markers.rate:.12g}" + "," * (width - 1),
+        ",," + ",".join(f"{n},," for n in markers.names)[:-2],
+        "Frame,Sub Frame" + ",X,Y,Z" * m,
+        ",," + ",".join(["mm"] * (3 * m)),
+    ]
+    t = markers.n_frames
+    fs = np.stack([markers.first_frame + np.arange(t), np.zeros(t, dtype=np.int64)], axis=1)
+    vals = markers.positions.reshape(t, 3 * m) * 1e3
+    return newline.join(head) + newline + _fmt_rows(fs, vals, "%.10g", newline) + newline
+
+
+def _write_sidecar(csv_path: Path, capture: Capture) -> None:
+    rec = {
+        "format": _SIDECAR_FORMAT,
+        "format_version": 1,
+        "softsense_version": __version__,
+        "metadata": dict(capture.metadata),
+    }
+    with atomic_open(sidecar_path(csv_path), "w", encoding="utf-8") as fh:
+        fh.write(to_json(rec))
+
+
+def write_nexus(capture: Capture, path: str | Path, *, split: bool = False,
+                frame_rate: float | None = None, newline: str = "\r\n") -> list[Path]:
+    """Write a capture as a Vicon Nexus CSV export (markers in mm), plus its metadata sidecar.
+
+    Parameters
+    ----------
+    capture : markers and/or analogs; analog rate must be an integer multiple of the marker
+        rate and analog ``t0`` on the frame grid (``t0 * frame_rate`` an integer)
+    path : target CSV. With ``split=False`` one file holds Devices, a blank line, then
+        Trajectories (as Nexus writes them). With ``split=True`` two files are written:
+        ``<stem>_devices.csv`` and ``<stem>_trajectories.csv`` beside ``path`` (each only if
+        the capture has that stream); ``path`` itself is not written.
+    frame_rate : Hz, the frame rate used to number an analogs-only capture (default: the
+        analog rate, one Sub Frame per Frame); ignored when the capture has markers
+    newline : line ending; Nexus on Windows writes CRLF
+
+    Returns
+    -------
+    the CSV paths written (each with a sidecar ``<file>.softsense.json``); all files are
+    written atomically.
+    """
+    path = Path(path)
+    if capture.markers is None and capture.analogs is None:
+        raise ValueError("capture has neither markers nor analogs")
+    fr = capture.markers.rate if capture.markers is not None else (frame_rate or capture.analogs.rate)
+    dev = None if capture.analogs is None else _section_devices(capture.analogs, fr, newline)
+    trj = None if capture.markers is None else _section_trajectories(capture.markers, newline)
+    if split:
+        targets = []
+        if dev is not None:
+            targets.append((path.with_name(f"{path.stem}_devices.csv"), dev))
+        if trj is not None:
+            targets.append((path.with_name(f"{path.stem}_trajectories.csv"), trj))
+    else:
+        targets = [(path, newline.join(s for s in (dev, trj) if s is not None))]
+    written = []
+    for p, text in targets:
+        with atomic_open(p, "w", encoding="utf-8", newline="") as fh:
+            fh.write(text)
+        _write_sidecar(p, capture)
+        written.append(p)
+    return written
