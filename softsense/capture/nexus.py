@@ -34,7 +34,6 @@ import io
 import json
 import logging
 import math
-import re
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -107,13 +106,13 @@ def _title_of(line: str) -> str | None:
 
 
 def _find_sections(lines: list[str]) -> list[_Section]:
-    starts = [(i, t) for i, ln in enumerate(lines) if (t := _title_of(ln)) is not None]
+    starts = [(i, t) for i, ln in enumerate(lines) if ln[:1].isalpha() and (t := _title_of(ln)) is not None]
     out = []
     for k, (i, title) in enumerate(starts):
         stop = starts[k + 1][0] if k + 1 < len(starts) else len(lines)
         end = i + 1
         # A section ends at its first blank line after the header, or at the next title.
-        while end < stop and not (end > i + 1 and _is_blank(lines[end])):
+        while end < stop and not (end > i + 1 and lines[end][:1] in ("", ",", " ", "\t") and _is_blank(lines[end])):
             end += 1
         out.append(_Section(title, i, end))
     return out
@@ -428,7 +427,7 @@ def _fmt_rows(first_cols: np.ndarray, values: np.ndarray, fmt_value: str, newlin
     both = np.concatenate([first_cols.astype(np.float64), values], axis=1)
     text = newline.join(fmt % tuple(row) for row in both.tolist())
     if np.isnan(values).any():
-        text = re.sub(r"(?<![A-Za-z])nan(?![A-Za-z])", "", text)
+        text = text.replace("nan", "")
     return text
 
 

@@ -1,0 +1,518 @@
+"""Training datasets from captures: shape targets, sensor windows, episode splits.
+
+:func:`build_dataset` turns captures (synthetic or Vicon) into the HDF5 dataset layout of
+``docs/architecture.md``:
+
+1. shape targets per marker frame (joint: R, T of the top triangle relative to the bottom one;
+   membrane: Bezier control points of the 7 x 7 marker grid, robot frame);
+2. the W most recent sensor samples of the LDR device (``"softsense LDR"``) per marker frame;
+3. frames whose markers cannot be fitted, or that lack a full window, are dropped (counted per
+   episode in the :class:`DatasetReport`);
+4. the split is by episode, never by frame: captures whose metadata says ``sequence ==
+   "test"`` (``softsense simulate --sequence test``) and captures passed as ``test`` form the
+   test split; the other captures are shuffled (seeded) into train and validation. A single
+   non-test capture is cut into contiguous time blocks that become the episodes (frames whose
+   sensor window would reach into the previous block are dropped, so no sensor sample is
+   shared between a training and a validation frame).
+
+The module also holds the small adapters the rest of ``softsense.learn`` uses to read datasets
+and model directories, and the LDR channel subsets of the sensor studies.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from softsense.assets import MarkerLayout, marker_layout
+from softsense.capture.dataset import Dataset, DatasetInfo, Episode, SplitArrays, read_dataset
+from softsense.capture.types import SENSOR_DEVICE, Capture
+from softsense.capture.windows import sensor_windows
+from softsense.errors import ConfigError, FormatError, LayoutMismatchError
+from softsense.provenance import provenance
+
+__all__ = [
+    "EpisodeReport",
+    "DatasetReport",
+    "ShapeTargets",
+    "build_dataset",
+    "capture_targets",
+    "parse_grid",
+    "ldr_names",
+    "ldr_subsets",
+    "select_channels",
+    "split_arrays",
+    "as_dataset",
+    "as_model",
+    "dataset_uv",
+    "check_model_dataset",
+    "thin_indices",
+    "NamedSplit",
+]
+
+log = logging.getLogger(__name__)
+
+TARGET_TYPE = {"joint": "rigid", "membrane": "bezier"}
+
+
+# ----------------------------------------------------------------------------- reports
+
+
+class EpisodeReport(NamedTuple):
+    """What happened to one episode's frames.
+
+    name : episode name in the dataset; source : the capture it came from; split : train |
+    val | test; sequence : the capture's ``sequence`` metadata ("" if none); n_frames :
+    marker frames of the episode before dropping; n_kept : frames in the dataset;
+    n_dropped_fit : frames whose markers could not be fitted (missing / degenerate);
+    n_dropped_window : frames without a full sensor window; n_dropped_boundary : frames
+    whose window reaches into the previous time block (single-capture block split only);
+    fit_rms_mm : mean RMS fitting residual of the kept frames, mm (NaN if none)
+    """
+
+    name: str
+    source: str
+    split: str
+    sequence: str
+    n_frames: int
+    n_kept: int
+    n_dropped_fit: int
+    n_dropped_window: int
+    n_dropped_boundary: int
+    fit_rms_mm: float
+
+    @property
+    def n_dropped(self) -> int:
+        return self.n_dropped_fit + self.n_dropped_window + self.n_dropped_boundary
+
+
+class DatasetReport(NamedTuple):
+    """Per-episode accounting of :func:`build_dataset` plus notes (e.g. how the split was made)."""
+
+    episodes: tuple[EpisodeReport, ...]
+    notes: tuple[str, ...]
+
+    def split_sizes(self) -> dict[str, int]:
+        """Frames per split."""
+        out = {"train": 0, "val": 0, "test": 0}
+        for e in self.episodes:
+            out[e.split] += e.n_kept
+        return out
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"episodes": [dict(e._asdict(), n_dropped=e.n_dropped) for e in self.episodes],
+                "notes": list(self.notes), "split_sizes": self.split_sizes()}
+
+    def lines(self) -> list[str]:
+        """Human-readable table rows (for the CLI)."""
+        rows = [f"{'episode':<28} {'split':<5} {'frames':>7} {'kept':>7} {'no-fit':>6} {'no-win':>6} "
+                f"{'bound':>5} {'fit rms mm':>10}  source"]
+        for e in self.episodes:
+            rows.append(f"{e.name:<28} {e.split:<5} {e.n_frames:>7} {e.n_kept:>7} {e.n_dropped_fit:>6} "
+                        f"{e.n_dropped_window:>6} {e.n_dropped_boundary:>5} {e.fit_rms_mm:>10.3f}  {e.source}")
+        s = self.split_sizes()
+        rows.append(f"frames per split: train {s['train']}, val {s['val']}, test {s['test']}")
+        rows.extend(f"note: {n}" for n in self.notes)
+        return rows
+
+
+# ----------------------------------------------------------------------------- targets
+
+
+class ShapeTargets(NamedTuple):
+    """Shape targets of every marker frame of one capture.
+
+    y : (T, D) float64 targets, SI, robot frame (NaN rows where not ``ok``)
+    ok : (T,) bool, the frame's markers could be fitted
+    markers : (T, M, 3) float64, metres, robot frame: joint the 6 triangle markers (B1..B3,
+        T1..T3), membrane the grid markers; NaN where missing
+    marker_names : M full names (``subject:marker``)
+    uv : (M, 2) float64 membrane marker parameters, None for the joint
+    rms : (T,) float64, metres, RMS fitting residual per frame (NaN where not ok)
+    target_names : D names
+    """
+
+    y: np.ndarray
+    ok: np.ndarray
+    markers: np.ndarray
+    marker_names: tuple[str, ...]
+    uv: np.ndarray | None
+    rms: np.ndarray
+    target_names: tuple[str, ...]
+
+
+def parse_grid(text: str | Sequence[int]) -> tuple[int, int]:
+    """``"5x5"`` or ``(5, 5)`` -> (5, 5); :class:`ConfigError` unless two ints >= 2."""
+    try:
+        if isinstance(text, str):
+            a, b = (int(p) for p in text.lower().replace("*", "x").split("x"))
+        else:
+            a, b = (int(p) for p in text)
+    except (TypeError, ValueError):
+        raise ConfigError(f"grid must look like 5x5, got {text!r}") from None
+    if a < 2 or b < 2:
+        raise ConfigError(f"grid must be at least 2x2, got {a}x{b}")
+    return a, b
+
+
+def capture_targets(capture: Capture, layout: MarkerLayout, grid: tuple[int, int] = (5, 5)) -> ShapeTargets:
+    """Shape targets of a capture's marker frames (robot frame, SI).
+
+    joint: robot frame from the bottom triangle (origin at its centroid, z up towards the top
+    triangle, y towards the layout's ``frame_y_marker``); ``y = [R row-major, T]`` with
+    ``top_i ~ R bottom_i + T`` (Horn fit). membrane: robot frame from the frame markers;
+    ``y`` = least-squares Bezier control points of the grid markers at their nominal (u, v).
+
+    Raises :class:`LayoutMismatchError` when the capture lacks the layout's markers.
+    """
+    from softsense import targets as _targets
+
+    if capture.markers is None:
+        raise LayoutMismatchError(f"{capture.source or 'capture'}: has no marker trajectories")
+    if layout.robot == "joint":
+        tg = _targets.joint_targets(capture, layout)
+        uv = None
+    elif layout.robot == "membrane":
+        tg = _targets.membrane_targets(capture, layout, grid=tuple(grid))
+        uv = tg.uv
+    else:
+        raise ConfigError(f"unknown robot kind {layout.robot!r}")
+    y = _targets.targets_to_vector(tg)
+    ok = np.asarray(tg.ok, dtype=bool) & np.isfinite(y).all(axis=1)
+    names = tuple(f"{layout.subject}:{n}" for n in tg.marker_names)
+    tnames = _targets.target_names(layout.robot, tuple(grid))
+    return ShapeTargets(y, ok, np.asarray(tg.markers, dtype=np.float64), names, uv,
+                        np.where(ok, tg.rms, np.nan), tuple(tnames))
+
+
+# ----------------------------------------------------------------------------- dataset
+
+
+def _source(c: Capture, i: int) -> str:
+    return str(c.source) if c.source else f"capture{i}"
+
+
+def _stem(src: str) -> str:
+    name = Path(src).name
+    for suf in (".softsense.json", ".csv", ".c3d", ".h5", ".hdf5"):
+        if name.lower().endswith(suf):
+            name = name[: -len(suf)]
+    keep = "".join(ch if (ch.isalnum() or ch in "-_.") else "_" for ch in name)
+    return keep or "capture"
+
+
+def _sensors(c: Capture, src: str):
+    s = c.sensors
+    if s is None:
+        raise LayoutMismatchError(f"{src}: has no {SENSOR_DEVICE!r} device (LDR channels)")
+    return s
+
+
+def build_dataset(captures: Sequence[Capture], *, robot: str = "joint", grid: Sequence[int] | str = (5, 5),
+                  window: int = 10, test: Sequence[Capture] = (), val_fraction: float = 0.2, seed: int = 0,
+                  blocks: int = 10) -> tuple[DatasetInfo, list[Episode], DatasetReport]:
+    """Shape targets + sensor windows of captures, split by episode.
+
+    Parameters
+    ----------
+    captures : captures for training/validation (those with metadata ``sequence == "test"``
+        go to the test split)
+    robot : ``"joint"`` or ``"membrane"`` (or a robot TOML path); captures whose metadata
+        names another robot are refused (:class:`LayoutMismatchError`)
+    grid : Bezier control grid (m + 1, n + 1) for the membrane (``"5x5"`` accepted); ignored
+        for the joint
+    window : W sensor samples per frame (the newest at or before the marker frame time)
+    test : further captures that form the test split
+    val_fraction : fraction of the non-test episodes used for validation (0 for none)
+    seed : seed of the train/validation shuffle
+    blocks : number of contiguous time blocks a single non-test capture is cut into
+
+    Returns
+    -------
+    (DatasetInfo, list[Episode], DatasetReport), ready for
+    :func:`softsense.capture.dataset.write_dataset`.
+
+    Raises
+    ------
+    LayoutMismatchError : captures with differing LDR channel lists, rates, or missing markers
+    ConfigError : bad parameters, or no frame survives
+    """
+    layout = marker_layout(robot)
+    kind = layout.robot
+    target_type = TARGET_TYPE[kind]
+    g = parse_grid(grid) if target_type == "bezier" else (0, 0)
+    if int(window) < 1:
+        raise ConfigError(f"window must be >= 1, got {window}")
+    window = int(window)
+    if not 0.0 <= float(val_fraction) < 1.0:
+        raise ConfigError(f"val_fraction must be in [0, 1), got {val_fraction}")
+    if blocks < 2:
+        raise ConfigError("blocks must be >= 2")
+    items: list[tuple[Capture, str, bool]] = []
+    for i, c in enumerate(captures):
+        items.append((c, _source(c, i), str(c.metadata.get("sequence", "")) == "test"))
+    for j, c in enumerate(test):
+        items.append((c, _source(c, len(captures) + j), True))
+    if not items:
+        raise ConfigError("no captures given")
+
+    # layout checks: one channel list, one sensor rate, one marker rate, one robot
+    ref_ch = ref_units = None
+    ref_rate = ref_mrate = None
+    for c, src, _ in items:
+        md_robot = c.metadata.get("robot")
+        if md_robot is not None and str(md_robot) not in (kind, str(robot)):
+            raise LayoutMismatchError(f"{src}: capture of robot {md_robot!r}, dataset for {kind!r}")
+        s = _sensors(c, src)
+        if c.markers is None:
+            raise LayoutMismatchError(f"{src}: has no marker trajectories")
+        if ref_ch is None:
+            ref_ch, ref_units, ref_rate, ref_mrate = s.channels, s.units, s.rate, c.markers.rate
+            ref_src = src
+        elif s.channels != ref_ch:
+            raise LayoutMismatchError(f"{src}: LDR channels {list(s.channels)} differ from {ref_src}'s "
+                                      f"{list(ref_ch)}")
+        elif s.rate != ref_rate or c.markers.rate != ref_mrate:
+            raise LayoutMismatchError(f"{src}: rates (sensor {s.rate} Hz, markers {c.markers.rate} Hz) differ "
+                                      f"from {ref_src}'s ({ref_rate} Hz, {ref_mrate} Hz)")
+
+    notes: list[str] = []
+    rng = np.random.default_rng(seed)
+    non_test = [k for k, (_, _, is_t) in enumerate(items) if not is_t]
+    # split assignment per item: list of (start, stop, split) marker-row blocks
+    plans: dict[int, list[tuple[int, int, str]]] = {}
+    for k, (c, src, is_t) in enumerate(items):
+        if is_t:
+            plans[k] = [(0, c.markers.n_frames, "test")]
+    if len(non_test) == 1 and val_fraction == 0:
+        k = non_test[0]
+        plans[k] = [(0, items[k][0].markers.n_frames, "train")]
+        notes.append("one non-test capture and val_fraction = 0: no validation split")
+    elif len(non_test) == 1:
+        k = non_test[0]
+        n = items[k][0].markers.n_frames
+        nb = min(blocks, max(1, n))
+        edges = np.linspace(0, n, nb + 1).round().astype(int)
+        n_val = 0 if val_fraction == 0 or nb < 2 else min(nb - 1, max(1, round(val_fraction * nb)))
+        val_blocks = set(rng.choice(nb, size=n_val, replace=False).tolist()) if n_val else set()
+        plans[k] = [(int(edges[b]), int(edges[b + 1]), "val" if b in val_blocks else "train") for b in range(nb)]
+        notes.append(f"only one non-test capture ({items[k][1]}): split into {nb} contiguous time blocks as "
+                     f"episodes, {n_val} for validation (blocks {sorted(val_blocks)})")
+    elif non_test:
+        n = len(non_test)
+        n_val = 0 if val_fraction == 0 else min(n - 1, max(1, round(val_fraction * n)))
+        order = rng.permutation(n)
+        val_set = {non_test[i] for i in order[:n_val]}
+        for k in non_test:
+            plans[k] = [(0, items[k][0].markers.n_frames, "val" if k in val_set else "train")]
+        notes.append(f"{n} non-test captures: {n - n_val} for training, {n_val} for validation (by capture)")
+    if not non_test:
+        notes.append("all captures are test captures: the dataset has no training split")
+
+    episodes: list[Episode] = []
+    reports: list[EpisodeReport] = []
+    uv = None
+    marker_names: tuple[str, ...] = ()
+    tnames: tuple[str, ...] = ()
+    used_names: set[str] = set()
+    for k, (c, src, _) in enumerate(items):
+        tg = capture_targets(c, layout, g)
+        uv, marker_names, tnames = tg.uv, tg.marker_names, tg.target_names
+        s = _sensors(c, src)
+        times = c.markers.times
+        win = sensor_windows(s.samples, s.t0, s.rate, times, window)
+        blocks_k = plans[k]
+        for b, (lo, hi, split) in enumerate(blocks_k):
+            sl = slice(lo, hi)
+            ok_fit = tg.ok[sl]
+            ok_win = win.valid[sl]
+            boundary = np.zeros(hi - lo, dtype=bool)
+            if b > 0:
+                # the window's oldest sample must be at or after the block's first frame time
+                first_sample = (win.last_index[sl] - (window - 1)) / s.rate + s.t0
+                boundary = first_sample < times[lo] - 1e-9
+            keep = ok_fit & ok_win & ~boundary
+            base = f"{k:03d}_{_stem(src)}" + (f"_b{b:02d}" if len(blocks_k) > 1 else "")
+            name = base
+            while name in used_names:
+                name += "_"
+            used_names.add(name)
+            idx = np.flatnonzero(keep) + lo
+            rms = tg.rms[idx]
+            reports.append(EpisodeReport(
+                name=name, source=src, split=split, sequence=str(c.metadata.get("sequence", "")),
+                n_frames=hi - lo, n_kept=int(idx.size), n_dropped_fit=int((~ok_fit).sum()),
+                n_dropped_window=int((ok_fit & ~ok_win).sum()),
+                n_dropped_boundary=int((ok_fit & ok_win & boundary).sum()),
+                fit_rms_mm=float(1e3 * rms.mean()) if rms.size else float("nan")))
+            episodes.append(Episode(name=name, split=split, x=win.x[idx], y=tg.y[idx], t=times[idx],
+                                    markers=tg.markers[idx], source=src,
+                                    sequence=str(c.metadata.get("sequence", "")),
+                                    n_dropped=int(hi - lo - idx.size)))
+    if sum(len(e.t) for e in episodes) == 0:
+        raise ConfigError("no frame has both a fitted shape and a full sensor window")
+    report = DatasetReport(tuple(reports), tuple(notes))
+    config = {"robot": kind, "grid": list(g), "window": window, "val_fraction": float(val_fraction),
+              "seed": int(seed), "blocks": int(blocks),
+              "sources": [src for _, src, _ in items], "test_sources": [src for _, src, t in items if t]}
+    layout_ids = sorted({str(c.metadata["layout_id"]) for c, _, _ in items if "layout_id" in c.metadata})
+    info = DatasetInfo(
+        robot=kind, target_type=target_type, grid=g, window=window, sensor_rate=float(ref_rate),
+        marker_rate=float(ref_mrate), channels=tuple(ref_ch), channel_units=tuple(ref_units),
+        target_names=tuple(tnames), marker_names=tuple(marker_names), uv=uv,
+        provenance=provenance(tool="softsense dataset", config=config, seed=int(seed),
+                              layout_ids=layout_ids, report=report.to_dict()))
+    return info, episodes, report
+
+
+# ----------------------------------------------------------------------------- channel subsets
+
+
+def ldr_names(n: int = 12) -> tuple[str, ...]:
+    """``LDR01`` .. ``LDRnn``."""
+    return tuple(f"LDR{i:02d}" for i in range(1, n + 1))
+
+
+def ldr_subsets(robot: str) -> dict[str, tuple[str, ...]]:
+    """The paper's sensor-count study: label -> LDR channel names.
+
+    membrane (module k = LDR(3k-2)..LDR(3k), four modules): ``1 LDR/module`` (the first of
+    each module), ``2 LDRs/module`` (the first two), ``3 LDRs/module`` (all 12).
+    joint (bellows k = LDR(4k-3)..LDR(4k), three bellows): ``1 LDR in 1 bellows`` (LDR01),
+    ``4 LDRs in 1 bellows`` (LDR01..04), ``4 LDRs in 3 bellows`` (all 12).
+    """
+    kind = "joint" if robot in ("joint", "rigid") else "membrane" if robot in ("membrane", "bezier") else None
+    if kind == "membrane":
+        return {f"{n} LDR{'s' if n > 1 else ''}/module": tuple(f"LDR{3 * k + j + 1:02d}" for k in range(4) for j in range(n))
+                for n in (1, 2, 3)}
+    if kind == "joint":
+        return {"1 LDR in 1 bellows": ("LDR01",), "4 LDRs in 1 bellows": ldr_names(4),
+                "4 LDRs in 3 bellows": ldr_names(12)}
+    raise ConfigError(f"unknown robot {robot!r}")
+
+
+def select_channels(x: np.ndarray, channels: Sequence[str], use: Sequence[str]) -> np.ndarray:
+    """Columns ``use`` of windows ``x`` (N, W, C) whose channels are ``channels``.
+
+    Returns (N, W, len(use)) (a view-free copy only when the order changes).
+    :class:`LayoutMismatchError` naming the channels that are absent.
+    """
+    channels = tuple(channels)
+    use = tuple(use)
+    if use == channels:
+        return x
+    missing = [c for c in use if c not in channels]
+    if missing:
+        raise LayoutMismatchError(f"channels {missing} not in the data; it has {list(channels)}")
+    return x[..., [channels.index(c) for c in use]]
+
+
+# ----------------------------------------------------------------------------- adapters
+
+
+class NamedSplit(NamedTuple):
+    """One split's arrays (:class:`softsense.capture.dataset.SplitArrays`) with episode names.
+
+    x (N, W, C) float32 raw windows; y (N, D) float64; t (N,) s; markers (N, M, 3) m robot
+    frame; episode (N,) str episode names
+    """
+
+    x: np.ndarray
+    y: np.ndarray
+    t: np.ndarray
+    markers: np.ndarray
+    episode: np.ndarray
+
+
+def split_arrays(ds: Dataset, split: str) -> NamedSplit:
+    """Frames of one split of a dataset, episode names instead of indices."""
+    a: SplitArrays = ds.arrays(split)
+    names = np.array([e.name for e in ds.episodes] or [""], dtype=str)
+    return NamedSplit(a.x, a.y, a.t, a.markers, names[a.episode] if a.episode.size else np.zeros(0, dtype=str))
+
+
+def as_dataset(dataset: Any) -> Dataset:
+    """A :class:`Dataset` from a path or a Dataset (or an ``(info, episodes)`` pair)."""
+    if isinstance(dataset, Dataset):
+        return dataset
+    if isinstance(dataset, (str, Path)):
+        return read_dataset(dataset)
+    if isinstance(dataset, tuple) and len(dataset) >= 2 and isinstance(dataset[0], DatasetInfo):
+        return Dataset(info=dataset[0], episodes=tuple(dataset[1]), path="<memory>")
+    raise TypeError(f"not a dataset: {type(dataset).__name__}")
+
+
+def dataset_uv(ds: Dataset) -> np.ndarray | None:
+    """(M, 2) float64 marker (u, v) of a membrane dataset, None for the joint."""
+    return None if ds.info.uv is None else np.asarray(ds.info.uv, dtype=np.float64)
+
+
+def _model_info(est: Any) -> dict[str, Any]:
+    for attr in ("info_", "model_info_", "info"):
+        v = getattr(est, attr, None)
+        if isinstance(v, Mapping):
+            return dict(v)
+    return {}
+
+
+def as_model(model: Any) -> tuple[Any, dict[str, Any]]:
+    """(estimator, model.json dict) from a model directory path or a fitted estimator."""
+    if isinstance(model, (str, Path)):
+        import json
+
+        from softsense.learn import modeldir
+
+        path = Path(model)
+        if not (path / "model.json").is_file():
+            raise FormatError(path, "not a softsense model directory (no model.json)")
+        loaded = modeldir.load_model(path)
+        est, info = (loaded if isinstance(loaded, tuple) else (loaded, _model_info(loaded)))
+        if not info:
+            info = json.loads((path / "model.json").read_text())
+        info = dict(info)
+        info.setdefault("path", str(path))
+        return est, info
+    if isinstance(model, tuple) and len(model) == 2:
+        return model[0], dict(model[1])
+    return model, _model_info(model)
+
+
+def check_model_dataset(est: Any, minfo: Mapping[str, Any], dinfo: DatasetInfo, channels: Sequence[str]) -> None:
+    """Refuse a model whose layout does not fit a dataset (:class:`LayoutMismatchError`).
+
+    Checks target type, grid, number of outputs, window length, sensor rate and the channel
+    list (``channels``, the dataset columns that will be fed to the model).
+    """
+    if all(k in minfo for k in ("channels", "window", "sensor_rate")):
+        from softsense.learn.modeldir import check_compatible
+
+        check_compatible(dict(minfo), channels=list(channels), window=dinfo.window, sensor_rate=dinfo.sensor_rate,
+                         target_type=dinfo.target_type, grid=dinfo.grid if dinfo.target_type == "bezier" else None)
+    problems = []
+    if "target_type" in minfo and minfo["target_type"] != dinfo.target_type:
+        problems.append(f"target type {minfo['target_type']!r} vs {dinfo.target_type!r}")
+    if dinfo.target_type == "bezier" and "grid" in minfo and tuple(minfo["grid"]) != tuple(dinfo.grid):
+        problems.append(f"grid {tuple(minfo['grid'])} vs {tuple(dinfo.grid)}")
+    if "target_names" in minfo and len(minfo["target_names"]) != len(dinfo.target_names):
+        problems.append(f"{len(minfo['target_names'])} outputs vs {len(dinfo.target_names)} targets")
+    if "window" in minfo and int(minfo["window"]) != int(dinfo.window):
+        problems.append(f"window {minfo['window']} vs {dinfo.window}")
+    if "sensor_rate" in minfo and float(minfo["sensor_rate"]) != float(dinfo.sensor_rate):
+        problems.append(f"sensor rate {minfo['sensor_rate']} Hz vs {dinfo.sensor_rate} Hz")
+    if minfo.get("channels") and tuple(minfo["channels"]) != tuple(channels):
+        problems.append(f"channels {list(minfo['channels'])} vs {list(channels)}")
+    if problems:
+        raise LayoutMismatchError("model and dataset do not match: " + "; ".join(problems))
+
+
+def thin_indices(n: int, max_n: int | None) -> np.ndarray:
+    """At most ``max_n`` evenly spaced indices of ``range(n)`` (all when ``max_n`` is None)."""
+    if max_n is None or n <= max_n:
+        return np.arange(n)
+    if max_n < 1:
+        raise ConfigError("max frames must be >= 1")
+    return np.unique(np.linspace(0, n - 1, int(max_n)).round().astype(np.int64))

@@ -1,0 +1,267 @@
+"""Numpy-only prediction from a saved model directory's weight arrays (no torch, no scikit-learn).
+
+The live runtime does not import ``softsense.learn``; it may import this module (it imports
+only numpy) or copy the math below, which is the complete definition of every model type.
+
+Common to all models
+--------------------
+Input ``X`` : (B, W, C) raw sensor windows (counts, oldest sample first), or one window (W, C).
+``input_mean``, ``input_std`` : (C,) per-channel statistics of the training windows.
+``output_mean``, ``output_std`` : (D,) per-output statistics of the training targets (for
+torch models the rotation entries have mean 0, std 1: they are not standardised).
+
+1. ``Xn = (X - input_mean) / input_std`` (broadcast over the channel axis).
+2. ``x = Xn.reshape(B, W * C)``: row-major flattening, feature index ``w * C + c``.
+3. a model-specific map gives ``z`` (B, D) in normalised target units.
+4. ``Y = z * output_std + output_mean``  (B, D) float64, SI target units (metres, rotation entries).
+
+Sklearn-type models (``weights.npz``; ``np.load(path, allow_pickle=False)``)
+--------------------------------------------------------------------------
+Every ``weights.npz`` holds ``format`` = "softsense-npz-model", ``model_type`` (0-d str),
+``window`` (0-d int W) and the four normalisation arrays above, plus:
+
+``mvlr``        ``coef`` (D, F), ``intercept`` (D,):       ``z = x @ coef.T + intercept``
+``svr``         ``support_vectors`` (S, F) (standardised, flattened windows; the union over the
+                D per-output regressors), ``dual_coef`` (D, S) (zero where an output's regressor
+                does not use that vector), ``intercept`` (D,), ``gamma`` (0-d):
+                ``K[b, s] = exp(-gamma |x_b - sv_s|^2)``, ``z = K @ dual_coef.T + intercept``
+``svr-nystroem`` ``components`` (K, F), ``normalization`` (K, K), ``gamma``, ``coef`` (D, K),
+                ``intercept`` (D,): ``phi = exp(-gamma |x - comp_k|^2) @ normalization.T``,
+                ``z = phi @ coef.T + intercept``
+
+Torch models (``weights.safetensors``; read with ``safetensors.numpy.load_file``)
+--------------------------------------------------------------------------------
+Tensors (float32): ``input_mean``, ``input_std`` (C,), ``output_mean``, ``output_std`` (D,),
+``tanh_mask`` (D,) bool (True for the 9 rotation entries of a rigid target), ``head.weight``
+(D, H), ``head.bias`` (D,) and
+
+``fnn``   ``hidden.weight`` (H, W*C), ``hidden.bias`` (H,):
+          ``h = sigmoid(x @ hidden.weight.T + hidden.bias)``
+``lstm``  ``lstm.weight_ih_l0`` (4H, C), ``lstm.weight_hh_l0`` (4H, H), ``lstm.bias_ih_l0``,
+          ``lstm.bias_hh_l0`` (4H,) in PyTorch's gate order (i, f, g, o). With h_0 = c_0 = 0,
+          for t = 0..W-1 on ``Xn[:, t]``: ``a = Xn_t @ W_ih.T + h @ W_hh.T + b_ih + b_hh``;
+          ``i, f, o = sigmoid(a_i), sigmoid(a_f), sigmoid(a_o)``; ``g = tanh(a_g)``;
+          ``c = f * c + i * g``; ``h = o * tanh(c)``. The last ``h`` feeds the head.
+
+Head: ``z = h @ head.weight.T + head.bias``, then ``z = tanh(z)`` where ``tanh_mask``.
+
+The prepared predictors (:class:`FNNForward`, :class:`LSTMForward`) fold the normalisation and
+``sigmoid(a) = 0.5 tanh(a / 2) + 0.5`` into the weights once, so one call costs a few small
+numpy operations (single-window latency: ``bench/learn_speed.py``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import numpy as np
+
+__all__ = [
+    "NPZ_FORMAT",
+    "predict_npz",
+    "FNNForward",
+    "LSTMForward",
+    "numpy_forward",
+    "make_numpy_forward",
+]
+
+NPZ_FORMAT = "softsense-npz-model"
+
+
+def _scalar_str(a) -> str:
+    return str(np.asarray(a).item()) if not isinstance(a, str) else a
+
+
+def _as_batch(X, window: int | None = None, n_channels: int | None = None) -> np.ndarray:
+    X = np.asarray(X, dtype=np.float64)
+    if X.ndim == 2:
+        X = X[None]
+    if X.ndim != 3:
+        raise ValueError(f"X must be (B, W, C) or (W, C), got shape {X.shape}")
+    if (window is not None and X.shape[1] != window) or (n_channels is not None and X.shape[2] != n_channels):
+        raise ValueError(f"model expects windows of {window} samples x {n_channels} channels, "
+                         f"got {X.shape[1]} x {X.shape[2]}")
+    return X
+
+
+def _rbf(x: np.ndarray, centres: np.ndarray, gamma: float) -> np.ndarray:
+    """exp(-gamma |x_b - centre_s|^2): (B, F), (S, F) -> (B, S) float64."""
+    d2 = (x * x).sum(1)[:, None] + (centres * centres).sum(1)[None, :] - 2.0 * (x @ centres.T)
+    np.maximum(d2, 0.0, out=d2)
+    return np.exp(-gamma * d2)
+
+
+def predict_npz(arrays: Mapping[str, np.ndarray], X: np.ndarray, *, chunk: int = 4096) -> np.ndarray:
+    """Predict with a sklearn-type model (mvlr, svr, svr-nystroem) from its ``weights.npz`` arrays.
+
+    Parameters
+    ----------
+    arrays : the arrays of ``weights.npz`` (``dict(np.load(path, allow_pickle=False))`` or the
+        NpzFile itself)
+    X : (B, W, C) or (W, C) raw sensor windows, counts (any float/int dtype)
+    chunk : rows per block for the kernel models (bounds memory at chunk x S floats)
+
+    Returns
+    -------
+    (B, D) float64 predicted targets, SI units (metres; rotation entries dimensionless).
+    """
+    model_type = _scalar_str(arrays["model_type"])
+    in_mean = np.asarray(arrays["input_mean"], np.float64)
+    in_std = np.asarray(arrays["input_std"], np.float64)
+    out_mean = np.asarray(arrays["output_mean"], np.float64)
+    out_std = np.asarray(arrays["output_std"], np.float64)
+    window = int(np.asarray(arrays["window"]).item())
+    X = _as_batch(X, window, in_mean.shape[0])
+    x = ((X - in_mean) / in_std).reshape(X.shape[0], -1)
+    if model_type == "mvlr":
+        z = x @ np.asarray(arrays["coef"], np.float64).T + np.asarray(arrays["intercept"], np.float64)
+    elif model_type in ("svr", "svr-nystroem"):
+        gamma = float(np.asarray(arrays["gamma"]).item())
+        intercept = np.asarray(arrays["intercept"], np.float64)
+        if model_type == "svr":
+            centres = np.asarray(arrays["support_vectors"], np.float64)
+            coef = np.asarray(arrays["dual_coef"], np.float64)
+            norm = None
+        else:
+            centres = np.asarray(arrays["components"], np.float64)
+            norm = np.asarray(arrays["normalization"], np.float64)
+            coef = np.asarray(arrays["coef"], np.float64)
+        z = np.empty((x.shape[0], intercept.shape[0]))
+        for s in range(0, x.shape[0], chunk):
+            k = _rbf(x[s:s + chunk], centres, gamma)
+            if norm is not None:
+                k = k @ norm.T
+            z[s:s + chunk] = k @ coef.T + intercept
+    else:
+        raise ValueError(f"predict_npz handles mvlr, svr, svr-nystroem; got model_type {model_type!r}")
+    return z * out_std + out_mean
+
+
+def _np(arrays: Mapping[str, np.ndarray], key: str) -> np.ndarray:
+    return np.asarray(arrays[key], dtype=np.float64)
+
+
+class _Head:
+    def __init__(self, arrays: Mapping[str, np.ndarray]):
+        self.w_t = np.ascontiguousarray(_np(arrays, "head.weight").T)  # (H, D)
+        self.b = _np(arrays, "head.bias")
+        self.out_mean = _np(arrays, "output_mean")
+        self.out_std = _np(arrays, "output_std")
+        mask = np.asarray(arrays["tanh_mask"]).astype(bool)
+        idx = np.flatnonzero(mask)
+        # a contiguous run (the rigid case, 0:9) indexes as a slice: cheaper than fancy indexing
+        if idx.size and np.all(np.diff(idx) == 1):
+            self.tanh_idx = slice(int(idx[0]), int(idx[-1]) + 1)
+        else:
+            self.tanh_idx = idx if idx.size else None
+
+    def __call__(self, h: np.ndarray) -> np.ndarray:
+        z = h @ self.w_t
+        z += self.b
+        if self.tanh_idx is not None:
+            z[:, self.tanh_idx] = np.tanh(z[:, self.tanh_idx])
+        z *= self.out_std
+        z += self.out_mean
+        return z
+
+
+class FNNForward:
+    """Prepared numpy forward pass of an ``fnn`` model.
+
+    ``FNNForward(arrays)(X)``: X (B, W, C) or (W, C) raw counts -> (B, D) float64 SI targets.
+    ``arrays`` are the tensors of ``weights.safetensors`` as numpy arrays (see module docstring).
+    The input normalisation is folded into the hidden layer: ``x_raw @ W'.T + b'`` with
+    ``W' = W / std`` and ``b' = b - W' @ mean`` (both tiled over the W samples of the window).
+    """
+
+    def __init__(self, arrays: Mapping[str, np.ndarray]):
+        w = _np(arrays, "hidden.weight")  # (H, W*C)
+        b = _np(arrays, "hidden.bias")
+        mean, std = _np(arrays, "input_mean"), _np(arrays, "input_std")
+        c = mean.shape[0]
+        self.window = w.shape[1] // c
+        self.n_channels = c
+        mean_f, std_f = np.tile(mean, self.window), np.tile(std, self.window)
+        w_s = w / std_f
+        # sigmoid(a) = 0.5 tanh(a/2) + 0.5: scale by 0.5 here, the affine part goes into the head
+        self.w_t = np.ascontiguousarray(0.5 * w_s.T)  # (W*C, H)
+        self.b = 0.5 * (b - w_s @ mean_f)
+        self.head = _Head(arrays)
+        # head(0.5 t + 0.5) = head.w (0.5 t) + (head.b + 0.5 head.w 1)
+        self.head.b = self.head.b + 0.5 * self.head.w_t.sum(0)
+        self.head.w_t = 0.5 * self.head.w_t
+
+    def __call__(self, X: np.ndarray) -> np.ndarray:
+        X = _as_batch(X, self.window, self.n_channels)
+        a = X.reshape(X.shape[0], -1) @ self.w_t
+        a += self.b
+        np.tanh(a, out=a)
+        return self.head(a)
+
+
+class LSTMForward:
+    """Prepared numpy forward pass of an ``lstm`` model (one layer, PyTorch gate semantics).
+
+    ``LSTMForward(arrays)(X)``: X (B, W, C) or (W, C) raw counts -> (B, D) float64 SI targets.
+    Gate rows are reordered to (i, f, o, g) and the sigmoid gates pre-scaled by 0.5, so each time
+    step is one matrix product, one tanh over 4H values and the cell update.
+    """
+
+    def __init__(self, arrays: Mapping[str, np.ndarray]):
+        w_ih = _np(arrays, "lstm.weight_ih_l0")  # (4H, C), gates i f g o
+        w_hh = _np(arrays, "lstm.weight_hh_l0")  # (4H, H)
+        b = _np(arrays, "lstm.bias_ih_l0") + _np(arrays, "lstm.bias_hh_l0")
+        mean, std = _np(arrays, "input_mean"), _np(arrays, "input_std")
+        H = w_hh.shape[1]
+        self.hidden = H
+        self.n_channels = mean.shape[0]
+        order = np.r_[0:2 * H, 3 * H:4 * H, 2 * H:3 * H]  # i f o g
+        scale = np.r_[np.full(3 * H, 0.5), np.ones(H)]
+        w_ih = w_ih[order] * scale[:, None]
+        w_hh = w_hh[order] * scale[:, None]
+        b = b[order] * scale
+        w_ih_s = w_ih / std  # fold the input normalisation
+        self.w_ih_t = np.ascontiguousarray(w_ih_s.T)  # (C, 4H)
+        self.b = b - w_ih_s @ mean
+        self.w_hh_t = np.ascontiguousarray(w_hh.T)  # (H, 4H)
+        self.head = _Head(arrays)
+
+    def __call__(self, X: np.ndarray) -> np.ndarray:
+        X = _as_batch(X, None, self.n_channels)
+        H = self.hidden
+        B, W, _ = X.shape
+        P = X @ self.w_ih_t  # (B, W, 4H)
+        P += self.b
+        h = c = None
+        for t in range(W):
+            a = P[:, t]
+            if h is not None:
+                a = a + h @ self.w_hh_t
+            np.tanh(a, out=a)
+            s = a[:, :3 * H]
+            s *= 0.5
+            s += 0.5
+            if c is None:
+                c = s[:, :H] * a[:, 3 * H:]
+            else:
+                c = s[:, H:2 * H] * c + s[:, :H] * a[:, 3 * H:]
+            h = s[:, 2 * H:3 * H] * np.tanh(c)
+        return self.head(h)
+
+
+def make_numpy_forward(arrays: Mapping[str, np.ndarray], model_type: str):
+    """Prepared numpy predictor for a torch model type (``"fnn"`` or ``"lstm"``)."""
+    if model_type == "fnn":
+        return FNNForward(arrays)
+    if model_type == "lstm":
+        return LSTMForward(arrays)
+    raise ValueError(f"numpy forward passes exist for fnn and lstm, not {model_type!r}")
+
+
+def numpy_forward(arrays: Mapping[str, np.ndarray], X: np.ndarray, *, model_type: str) -> np.ndarray:
+    """One-shot numpy forward pass of an fnn/lstm model from its ``weights.safetensors`` arrays.
+
+    X : (B, W, C) or (W, C) raw counts -> (B, D) float64 SI targets. For repeated calls build the
+    predictor once with :func:`make_numpy_forward`.
+    """
+    return make_numpy_forward(arrays, model_type)(X)

@@ -1,0 +1,821 @@
+"""Thin-shell finite elements with pressurised cavities, solved by sparse Newton.
+
+Model
+-----
+* Membrane: constant-strain triangles of an incompressible hyperelastic sheet. With the
+  in-plane right Cauchy-Green tensor ``C = F^T F`` (2x2) the thickness stretch is eliminated by
+  incompressibility (``lambda_3^2 = 1 / det C``), so ``I1 = tr C + 1 / det C`` and the energy
+  of a triangle is ``A0 t W(I1)`` with the Yeoh law
+  ``W = C10 (I1-3) + C20 (I1-3)^2 + C30 (I1-3)^3`` (Neo-Hookean: C20 = C30 = 0, shear
+  modulus ``mu = 2 C10``, small-strain Young's modulus ``E = 6 C10``).
+* Bending: discrete-shell hinge energy ``k_b w_e (theta_e - theta0_e)^2`` over interior edges,
+  ``w_e = 3 |e0|^2 / (A0_a + A0_b)``, with the plate modulus ``k_b = bending_scale D / 2``,
+  ``D = E t^3 / 9`` (``E t^3 / (12 (1 - nu^2))`` at ``nu = 1/2``), rest angles from the rest mesh.
+* Cavities: closed, outward-oriented face sets over the nodes (they may include faces of
+  fixed nodes that are part of no element, e.g. a rigid floor). Pressure ``p`` does work
+  ``p V``; a cavity is either pressure controlled or volume controlled (``V`` prescribed, the
+  pressure being the Lagrange multiplier).
+* Gravity (lumped masses ``rho t A0 / 3``), external nodal forces, pinned DOFs (any subset of
+  a node's components; their positions are prescribed by the caller, e.g. from a rigid body's
+  pose).
+* Optional implicit-Euler dynamics: the incremental potential adds
+  ``(1 / 2 h^2) ||x - x_pred||_M^2`` with ``x_pred = x + h v``; quasi-static by default.
+
+Solver: Newton on the free DOFs with the analytic per-element Hessians (membrane, bending,
+``-p d2V/dx2``) assembled into scipy.sparse via a precomputed pattern (``np.bincount``),
+sparse LU (SuperLU), a backtracking line search on the energy (pressure control) or on the
+KKT residual (volume control), a diagonal shift when the direction is not a descent direction
+or the factorisation fails, and substepping of the load increment on failure. Non-convergence
+is always reported in the result (``converged = False``) and the state then returned is the
+last iterate: callers must not write it as data.
+
+Units: SI throughout (m, Pa, N, kg, s).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from softsense.errors import ConfigError
+from softsense.sim.shell_mesh import interior_hinges, mesh_volume_hess_blocks, _skew
+
+__all__ = [
+    "Yeoh",
+    "ShellModel",
+    "ShellState",
+    "ShellInputs",
+    "SolverOptions",
+    "ShellStepResult",
+    "EnergyTerms",
+    "make_shell_model",
+    "shell_rest_state",
+    "shell_step",
+    "solve_static",
+    "shell_energy",
+    "cavity_volumes",
+    "cavity_volume_grads",
+    "membrane_energy",
+    "bending_energy",
+    "dihedral_angles",
+]
+
+log = logging.getLogger(__name__)
+
+
+# ----------------------------------------------------------------------------- material
+
+
+@dataclass(frozen=True)
+class Yeoh:
+    """Incompressible Yeoh law ``W = C10 (I1-3) + C20 (I1-3)^2 + C30 (I1-3)^3`` (Pa).
+
+    Neo-Hookean is ``Yeoh(mu / 2)``. ``E = 6 C10`` is the small-strain Young's modulus.
+    """
+
+    c10: float
+    c20: float = 0.0
+    c30: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite([self.c10, self.c20, self.c30]).all()):
+            raise ConfigError("Yeoh constants must be finite")
+        if self.c10 <= 0:
+            raise ConfigError(f"Yeoh C10 must be positive, got {self.c10} Pa")
+        if self.c20 < 0 or self.c30 < 0:
+            raise ConfigError(f"Yeoh C20, C30 must be >= 0 (stable, stiffening), got {self.c20}, {self.c30} Pa")
+
+    @property
+    def youngs_modulus(self) -> float:
+        """Small-strain Young's modulus, Pa (``6 C10``)."""
+        return 6.0 * self.c10
+
+    def derivatives(self, i1: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(W, dW/dI1, d2W/dI1^2) at ``i1 (...)``; Pa."""
+        s = i1 - 3.0
+        w = self.c10 * s + self.c20 * s**2 + self.c30 * s**3
+        w1 = self.c10 + 2 * self.c20 * s + 3 * self.c30 * s**2
+        w2 = 2 * self.c20 + 6 * self.c30 * s
+        return w, w1, w2
+
+
+# ----------------------------------------------------------------------------- model / state
+
+
+@dataclass(frozen=True, eq=False)
+class ShellModel:
+    """Static shell model (geometry, material, supports, cavities); build with :func:`make_shell_model`.
+
+    Attributes
+    ----------
+    rest : (N, 3) float64, metres: rest (stress-free) node positions
+    triangles : (T, 3) int64 elastic triangles (counter-clockwise about their outward normal)
+    thickness : (T,) float64, metres, rest thickness per triangle
+    material : the Yeoh law (Pa)
+    density : kg/m^3
+    bending_scale : multiplies the plate bending modulus (0 = pure membrane)
+    fixed : (N, 3) bool, True where a DOF is prescribed (pinned / attached)
+    cavities : K face arrays ``(F_k, 3) int64``, each a closed, outward-oriented surface
+    gravity : (3,) float64, m/s^2
+    Derived (precomputed): ``dm_inv (T, 2, 2)``, ``area0 (T,)`` m^2, ``hinges (H, 4)``,
+    ``hinge_k (H,)`` N m (``k_b w_e``), ``theta0 (H,)`` rad, ``mass (N,)`` kg, ``free (3N,)``
+    bool, the Hessian pattern, ``h_char`` (m, mean edge length), ``force_scale`` (N).
+    """
+
+    rest: np.ndarray
+    triangles: np.ndarray
+    thickness: np.ndarray
+    material: Yeoh
+    density: float
+    bending_scale: float
+    fixed: np.ndarray
+    cavities: tuple[np.ndarray, ...]
+    gravity: np.ndarray
+    dm_inv: np.ndarray = field(repr=False)
+    area0: np.ndarray = field(repr=False)
+    hinges: np.ndarray = field(repr=False)
+    hinge_k: np.ndarray = field(repr=False)
+    theta0: np.ndarray = field(repr=False)
+    mass: np.ndarray = field(repr=False)
+    free: np.ndarray = field(repr=False)
+    h_char: float = 0.0
+    force_scale: float = 0.0
+    _pattern: "_Pattern | None" = field(default=None, repr=False)
+
+    @property
+    def n_nodes(self) -> int:
+        return self.rest.shape[0]
+
+    @property
+    def n_cavities(self) -> int:
+        return len(self.cavities)
+
+
+class _Pattern(NamedTuple):
+    """Sparse Hessian pattern over free DOFs: entry ``e`` of the concatenated element
+    Hessians goes to CSR data slot ``slot[keep][e']``."""
+
+    keep: np.ndarray  # (E,) bool: both DOFs free
+    slot: np.ndarray  # (E_keep,) int64 -> CSR data index
+    indptr: np.ndarray
+    indices: np.ndarray
+    nnz: int
+    n_free: int
+    diag_slot: np.ndarray  # (n_free,) CSR slot of each diagonal entry
+    free_index: np.ndarray  # (3N,) int64 index among free DOFs, -1 if fixed
+
+
+class ShellState(NamedTuple):
+    """Dynamic state.
+
+    x : (N, 3) float64, metres, node positions (fixed DOFs hold their prescribed values)
+    v : (N, 3) float64, m/s, node velocities (zero in quasi-static use)
+    pressures : (K,) float64, Pa, cavity gauge pressures (the multipliers for volume control)
+    volumes : (K,) float64, m^3, cavity volumes at ``x``
+    """
+
+    x: np.ndarray
+    v: np.ndarray
+    pressures: np.ndarray
+    volumes: np.ndarray
+
+
+class ShellInputs(NamedTuple):
+    """Loads and controls for one step.
+
+    pressures : (K,) float64, Pa: prescribed pressure of each pressure-controlled cavity
+        (ignored where ``volumes`` is set)
+    volumes : (K,) float64, m^3, or None: prescribed volume per cavity, NaN = pressure control
+    forces : (N, 3) float64, newtons, external nodal forces, or None
+    prescribed : (N, 3) float64, metres, positions of the fixed DOFs, or None (keep the state's)
+    """
+
+    pressures: np.ndarray
+    volumes: np.ndarray | None = None
+    forces: np.ndarray | None = None
+    prescribed: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class SolverOptions:
+    """Newton solver settings.
+
+    rtol_force : convergence when max |free force residual| <= rtol_force * model.force_scale
+    rtol_volume : and, for volume-controlled cavities, |V - V*| <= rtol_volume * max(V*, h^3)
+    max_iter : Newton iterations per (sub)step
+    max_substeps : the load increment is split into 2, 4, ... up to this many substeps on failure
+    dt : implicit-Euler time step, s (0 = quasi-static)
+    """
+
+    rtol_force: float = 1e-7
+    rtol_volume: float = 1e-9
+    max_iter: int = 40
+    max_substeps: int = 16
+    dt: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not (self.rtol_force > 0 and self.rtol_volume > 0):
+            raise ConfigError("solver tolerances must be positive")
+        if self.max_iter < 1 or self.max_substeps < 1:
+            raise ConfigError("max_iter and max_substeps must be >= 1")
+        if self.dt < 0:
+            raise ConfigError("dt must be >= 0")
+
+
+class ShellStepResult(NamedTuple):
+    """Result of :func:`shell_step` / :func:`solve_static`.
+
+    state : the new state; when not converged, the last equilibrium reached on the way (its
+        pressures / volumes are those of that partial load, not the inputs'): never write it as data
+    converged : True only if every substep met the tolerances
+    iterations : total Newton iterations over all substeps
+    residual : max |free force residual|, newtons, at the solution (of the failed attempt when
+        not converged)
+    substeps : number of substeps used for the last attempt
+    """
+
+    state: ShellState
+    converged: bool
+    iterations: int
+    residual: float
+    substeps: int
+
+
+class EnergyTerms(NamedTuple):
+    """Total energy and its derivatives.
+
+    energy : J; grad : (N, 3) float64, N (dE/dx); hess : scipy.sparse CSR over the free DOFs
+    (or None); volumes : (K,) m^3; vol_grads : (K, N, 3) m^2
+    """
+
+    energy: float
+    grad: np.ndarray
+    hess: "sp.csr_matrix | None"
+    volumes: np.ndarray
+    vol_grads: np.ndarray
+
+
+def _rest_frames(rest: np.ndarray, tris: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    x = rest[tris]
+    e1 = x[:, 1] - x[:, 0]
+    e2 = x[:, 2] - x[:, 0]
+    l1 = np.linalg.norm(e1, axis=1)
+    cr = np.linalg.norm(np.cross(e1, e2), axis=1)
+    if np.any(cr <= 1e-14 * np.maximum(l1, 1e-30) ** 2) or np.any(l1 <= 0):
+        raise ConfigError("degenerate (zero-area) triangle in the rest mesh")
+    dm = np.zeros((len(tris), 2, 2))
+    dm[:, 0, 0] = l1
+    dm[:, 0, 1] = np.einsum("ti,ti->t", e1, e2) / l1
+    dm[:, 1, 1] = cr / l1
+    return np.linalg.inv(dm), 0.5 * cr
+
+
+def make_shell_model(
+    rest: np.ndarray,
+    triangles: np.ndarray,
+    *,
+    thickness: float | np.ndarray,
+    material: Yeoh,
+    density: float = 1080.0,
+    bending_scale: float = 1.0,
+    fixed: np.ndarray | None = None,
+    cavities: tuple[np.ndarray, ...] | list[np.ndarray] = (),
+    gravity: tuple[float, float, float] | np.ndarray = (0.0, 0.0, 0.0),
+) -> ShellModel:
+    """Validate the inputs and precompute everything the solver needs.
+
+    rest : (N, 3) float64, metres; triangles : (T, 3) int; thickness : metres, scalar or (T,);
+    fixed : (N, 3) bool (None = nothing fixed); cavities : closed outward face sets (F_k, 3) int;
+    gravity : (3,) m/s^2. Raises :class:`ConfigError` on bad values.
+    """
+    rest = np.array(rest, dtype=np.float64)
+    tris = np.array(triangles, dtype=np.int64)
+    n = rest.shape[0]
+    if rest.ndim != 2 or rest.shape[1] != 3 or tris.ndim != 2 or tris.shape[1] != 3:
+        raise ConfigError("rest must be (N, 3) and triangles (T, 3)")
+    if tris.size and (tris.min() < 0 or tris.max() >= n):
+        raise ConfigError("triangle index out of range")
+    t = np.broadcast_to(np.asarray(thickness, dtype=np.float64), (len(tris),)).copy()
+    if np.any(~np.isfinite(t)) or np.any(t <= 0):
+        raise ConfigError("thickness must be positive")
+    if not (density > 0) or not np.isfinite(density):
+        raise ConfigError("density must be positive")
+    if bending_scale < 0:
+        raise ConfigError("bending_scale must be >= 0")
+    fx = np.zeros((n, 3), bool) if fixed is None else np.array(fixed, dtype=bool)
+    if fx.shape != (n, 3):
+        raise ConfigError(f"fixed must be ({n}, 3) bool")
+    cav = tuple(np.array(c, dtype=np.int64) for c in cavities)
+    for c in cav:
+        if c.ndim != 2 or c.shape[1] != 3 or c.min() < 0 or c.max() >= n:
+            raise ConfigError("cavity faces must be (F, 3) node indices")
+    # nodes in no element and no cavity must be fixed (they have no stiffness)
+    used = np.zeros(n, bool)
+    used[tris.ravel()] = True
+    if not np.all(fx[~used]):
+        raise ConfigError("nodes that belong to no triangle must be fixed")
+    dm_inv, area0 = _rest_frames(rest, tris)
+    hg = interior_hinges(tris)
+    h = hg.verts
+    e0 = rest[h[:, 1]] - rest[h[:, 0]]
+    w_e = 3.0 * np.einsum("hi,hi->h", e0, e0) / (area0[hg.faces[:, 0]] + area0[hg.faces[:, 1]])
+    t_h = 0.5 * (t[hg.faces[:, 0]] + t[hg.faces[:, 1]])
+    d_plate = material.youngs_modulus * t_h**3 / 9.0
+    hinge_k = bending_scale * 0.5 * d_plate * w_e
+    theta0 = dihedral_angles(rest, h)
+    mass = np.zeros(n)
+    np.add.at(mass, tris.ravel(), np.repeat(density * t * area0 / 3.0, 3))
+    free = ~fx.ravel()
+    edges = np.concatenate([rest[tris[:, 1]] - rest[tris[:, 0]], rest[tris[:, 2]] - rest[tris[:, 1]]])
+    h_char = float(np.mean(np.linalg.norm(edges, axis=1)))
+    force_scale = float(material.c10 * np.mean(t) * h_char)
+    model = ShellModel(rest, tris, t, material, float(density), float(bending_scale), fx, cav,
+                       np.asarray(gravity, dtype=np.float64).reshape(3), dm_inv, area0, h, hinge_k,
+                       theta0, mass, free, h_char, force_scale)
+    object.__setattr__(model, "_pattern", _build_pattern(model))
+    return model
+
+
+def _elem_dofs(nodes: np.ndarray) -> np.ndarray:
+    """(E, k) node indices -> (E, 3k) DOF indices (node-major)."""
+    return (3 * nodes[:, :, None] + np.arange(3)).reshape(nodes.shape[0], -1)
+
+
+def _pairs(dofs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    m = dofs.shape[1]
+    r = np.repeat(dofs, m, axis=1).ravel()
+    c = np.tile(dofs, (1, m)).ravel()
+    return r, c
+
+
+def _build_pattern(model: ShellModel) -> _Pattern:
+    n3 = 3 * model.n_nodes
+    rows, cols = [], []
+    blocks = [model.triangles]
+    if model.bending_scale > 0 and len(model.hinges):
+        blocks.append(model.hinges)
+    blocks += list(model.cavities)
+    for b in blocks:
+        r, c = _pairs(_elem_dofs(b))
+        rows.append(r)
+        cols.append(c)
+    diag = np.arange(n3)
+    rows.append(diag)
+    cols.append(diag)
+    r = np.concatenate(rows)
+    c = np.concatenate(cols)
+    free = model.free
+    fidx = np.full(n3, -1, np.int64)
+    fidx[free] = np.arange(free.sum())
+    keep = free[r] & free[c]
+    rf, cf = fidx[r[keep]], fidx[c[keep]]
+    nf = int(free.sum())
+    key = rf * nf + cf
+    uniq, slot = np.unique(key, return_inverse=True)
+    ur, uc = uniq // nf, uniq % nf
+    indptr = np.searchsorted(ur, np.arange(nf + 1)).astype(np.int64)
+    dkey = np.arange(nf) * nf + np.arange(nf)
+    diag_slot = np.searchsorted(uniq, dkey)
+    return _Pattern(keep, slot.astype(np.int64), indptr, uc.astype(np.int64), len(uniq), nf, diag_slot, fidx)
+
+
+def shell_rest_state(model: ShellModel) -> ShellState:
+    """The unloaded state: nodes at rest, zero velocity, zero pressure."""
+    x = model.rest.copy()
+    vol = cavity_volumes(model, x)
+    return ShellState(x, np.zeros_like(x), np.zeros(model.n_cavities), vol)
+
+
+# ----------------------------------------------------------------------------- energies
+
+
+def membrane_energy(model: ShellModel, x: np.ndarray, order: int = 2):
+    """Membrane energy of all triangles.
+
+    x : (N, 3) float64, metres
+    returns (energy (T,) J, grad (T, 3, 3) N per triangle vertex, hess (T, 3, 3, 3, 3) N/m or None)
+    ``hess[t, a, i, b, j] = d2E_t / dx_{a,i} dx_{b,j}``. ``order`` 0/1/2 = what to compute.
+    """
+    tri = model.triangles
+    xe = x[tri]
+    ds = np.stack([xe[:, 1] - xe[:, 0], xe[:, 2] - xe[:, 0]], -1)  # (T, 3, 2)
+    F = ds @ model.dm_inv  # (T, 3, 2)
+    f1, f2 = F[..., 0], F[..., 1]
+    a11 = np.einsum("ti,ti->t", f1, f1)
+    a22 = np.einsum("ti,ti->t", f2, f2)
+    a12 = np.einsum("ti,ti->t", f1, f2)
+    J = a11 * a22 - a12**2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        i1 = a11 + a22 + 1.0 / J
+    w, w1, w2 = model.material.derivatives(i1)
+    vol = model.area0 * model.thickness
+    e = vol * np.where(J > 0, w, np.inf)
+    if order == 0:
+        return e, None, None
+    # dJ/df (T, 2, 3)
+    dJ = np.stack([2 * f1 * a22[:, None] - 2 * a12[:, None] * f2,
+                   2 * f2 * a11[:, None] - 2 * a12[:, None] * f1], 1)
+    dI = 2 * np.swapaxes(F, 1, 2) - dJ / (J**2)[:, None, None]  # (T, 2, 3)
+    dW = w1[:, None, None] * dI
+    # shape-function weights: df_c/dx_v = wv[v, c] I
+    dmi = model.dm_inv
+    wv = np.stack([-(dmi[:, 0, :] + dmi[:, 1, :]), dmi[:, 0, :], dmi[:, 1, :]], 1)  # (T, 3 v, 2 c)
+    grad = vol[:, None, None] * np.einsum("tvc,tci->tvi", wv, dW)
+    if order == 1:
+        return e, grad, None
+    eye = np.eye(3)
+    d2J = np.empty((len(tri), 2, 3, 2, 3))
+    d2J[:, 0, :, 0, :] = 2 * a22[:, None, None] * eye - 2 * np.einsum("ti,tj->tij", f2, f2)
+    d2J[:, 1, :, 1, :] = 2 * a11[:, None, None] * eye - 2 * np.einsum("ti,tj->tij", f1, f1)
+    off = (4 * np.einsum("ti,tj->tij", f1, f2) - 2 * np.einsum("ti,tj->tij", f2, f1)
+           - 2 * a12[:, None, None] * eye)
+    d2J[:, 0, :, 1, :] = off
+    d2J[:, 1, :, 0, :] = np.swapaxes(off, 1, 2)
+    Jm2 = 1.0 / J**2
+    d2I = (2 * np.einsum("ij,kl->ikjl", np.eye(2), eye)[None]
+           + 2 * (Jm2 / J)[:, None, None, None, None] * np.einsum("tci,tdj->tcidj", dJ, dJ)
+           - Jm2[:, None, None, None, None] * d2J)
+    d2W = (w2[:, None, None, None, None] * np.einsum("tci,tdj->tcidj", dI, dI)
+           + w1[:, None, None, None, None] * d2I)
+    hess = vol[:, None, None, None, None] * np.einsum("tvc,tcidj,tud->tviuj", wv, d2W, wv, optimize=True)
+    return e, grad, hess
+
+
+def dihedral_angles(x: np.ndarray, hinges: np.ndarray) -> np.ndarray:
+    """(H,) float64, radians: signed dihedral angle of each hinge (0 = flat).
+
+    x : (N, 3) metres; hinges : (H, 4) [x0, x1, x2, x3] as in :class:`~softsense.sim.shell_mesh.Hinges`
+    """
+    p = x[hinges]
+    e = p[:, 1] - p[:, 0]
+    n1 = np.cross(e, p[:, 2] - p[:, 0])
+    n2 = np.cross(p[:, 3] - p[:, 0], e)
+    en = e / np.linalg.norm(e, axis=1, keepdims=True)
+    s = np.einsum("hi,hi->h", np.cross(n1, n2), en)
+    c = np.einsum("hi,hi->h", n1, n2)
+    return np.arctan2(s, c)
+
+
+def bending_energy(model: ShellModel, x: np.ndarray, order: int = 2):
+    """Hinge bending energy.
+
+    x : (N, 3) float64, metres
+    returns (energy (H,) J, grad (H, 4, 3) N, hess (H, 4, 3, 4, 3) N/m or None)
+    """
+    h = model.hinges
+    k = model.hinge_k
+    theta = dihedral_angles(x, h)
+    d = theta - model.theta0
+    e_b = k * d**2
+    if order == 0:
+        return e_b, None, None
+    p = x[h]
+    e = p[:, 1] - p[:, 0]
+    a = p[:, 2] - p[:, 0]
+    b = p[:, 3] - p[:, 0]
+    n1 = np.cross(e, a)
+    n2 = np.cross(b, e)
+    A1 = np.einsum("hi,hi->h", n1, n1)
+    A2 = np.einsum("hi,hi->h", n2, n2)
+    E = np.einsum("hi,hi->h", e, e)
+    le = np.sqrt(E)
+    m1 = n1 / A1[:, None]
+    m2 = n2 / A2[:, None]
+    s2 = np.einsum("hi,hi->h", a, e) / E
+    s3 = np.einsum("hi,hi->h", b, e) / E
+    g2 = -le[:, None] * m1
+    g3 = -le[:, None] * m2
+    g0 = -(1 - s2)[:, None] * g2 - (1 - s3)[:, None] * g3
+    g1 = -s2[:, None] * g2 - s3[:, None] * g3
+    gt = np.stack([g0, g1, g2, g3], 1)  # (H, 4, 3) dtheta/dx
+    grad = (2 * k * d)[:, None, None] * gt
+    if order == 1:
+        return e_b, grad, None
+    nh = len(h)
+    Z = np.zeros((nh, 3, 3))
+    Sa, Se, Sb = _skew(a), _skew(e), _skew(b)
+    Dn1 = np.stack([Sa - Se, -Sa, Se, Z], 2)  # (H, 3, 4, 3)
+    Dn2 = np.stack([Se - Sb, Sb, Z, -Se], 2)
+    eye = np.eye(3)
+    P1 = eye / A1[:, None, None] - 2 * np.einsum("hi,hj->hij", n1, n1) / (A1**2)[:, None, None]
+    P2 = eye / A2[:, None, None] - 2 * np.einsum("hi,hj->hij", n2, n2) / (A2**2)[:, None, None]
+    eh = e / le[:, None]
+    zero = np.zeros((nh, 3))
+    dle = np.stack([-eh, eh, zero, zero], 1)  # (H, 4, 3)
+    Dg2 = -(np.einsum("hi,hbj->hibj", m1, dle) + le[:, None, None, None] * np.einsum("hik,hkbj->hibj", P1, Dn1))
+    Dg3 = -(np.einsum("hi,hbj->hibj", m2, dle) + le[:, None, None, None] * np.einsum("hik,hkbj->hibj", P2, Dn2))
+    ae = np.einsum("hi,hi->h", a, e)
+    be = np.einsum("hi,hi->h", b, e)
+    ds2 = np.stack([(-e - a) / E[:, None] + 2 * (ae / E**2)[:, None] * e,
+                    a / E[:, None] - 2 * (ae / E**2)[:, None] * e, e / E[:, None], zero], 1)
+    ds3 = np.stack([(-e - b) / E[:, None] + 2 * (be / E**2)[:, None] * e,
+                    b / E[:, None] - 2 * (be / E**2)[:, None] * e, zero, e / E[:, None]], 1)
+    o2 = np.einsum("hi,hbj->hibj", g2, ds2)
+    o3 = np.einsum("hi,hbj->hibj", g3, ds3)
+    c4 = lambda s: s[:, None, None, None]  # noqa: E731
+    H0 = -c4(1 - s2) * Dg2 + o2 - c4(1 - s3) * Dg3 + o3
+    H1 = -c4(s2) * Dg2 - o2 - c4(s3) * Dg3 - o3
+    Ht = np.stack([H0, H1, Dg2, Dg3], 1)  # (H, 4, 3, 4, 3) d2theta/dx2
+    Ht = 0.5 * (Ht + np.transpose(Ht, (0, 3, 4, 1, 2)))
+    hess = (2 * k)[:, None, None, None, None] * (np.einsum("hai,hbj->haibj", gt, gt) + d[:, None, None, None, None] * Ht)
+    return e_b, grad, hess
+
+
+def cavity_volumes(model: ShellModel, x: np.ndarray) -> np.ndarray:
+    """(K,) float64, m^3: volume of each cavity at ``x (N, 3)`` metres."""
+    out = np.zeros(model.n_cavities)
+    for k, f in enumerate(model.cavities):
+        p = x[f]
+        out[k] = np.einsum("fi,fi->", p[:, 0], np.cross(p[:, 1], p[:, 2])) / 6.0
+    return out
+
+
+def cavity_volume_grads(model: ShellModel, x: np.ndarray) -> np.ndarray:
+    """(K, N, 3) float64, m^2: dV_k/dx."""
+    out = np.zeros((model.n_cavities,) + x.shape)
+    for k, f in enumerate(model.cavities):
+        p = x[f]
+        g = np.stack([np.cross(p[:, 1], p[:, 2]), np.cross(p[:, 2], p[:, 0]), np.cross(p[:, 0], p[:, 1])], 1) / 6.0
+        np.add.at(out[k], f.ravel(), g.reshape(-1, 3))
+    return out
+
+
+def _scatter_grad(n: int, nodes: np.ndarray, g: np.ndarray) -> np.ndarray:
+    out = np.bincount(_elem_dofs(nodes).ravel(), weights=g.ravel(), minlength=3 * n)
+    return out.reshape(n, 3)
+
+
+def shell_energy(
+    model: ShellModel,
+    x: np.ndarray,
+    pressures: np.ndarray,
+    *,
+    forces: np.ndarray | None = None,
+    inertia: tuple[np.ndarray, float] | None = None,
+    order: int = 2,
+) -> EnergyTerms:
+    """Total potential ``Psi(x) = E_mem + E_bend - sum_k p_k V_k - f . x - m g . x (+ inertia)``.
+
+    x : (N, 3) float64, metres; pressures : (K,) Pa; forces : (N, 3) N or None;
+    inertia : (x_pred (N, 3) m, h s) for implicit Euler, or None.
+    ``order`` 0 energy only (grad/hess zero/None), 1 + gradient, 2 + sparse Hessian (free DOFs).
+    """
+    n = model.n_nodes
+    p = np.asarray(pressures, dtype=np.float64).reshape(model.n_cavities)
+    em, gm, hm = membrane_energy(model, x, order)
+    energy = float(em.sum())
+    use_b = model.bending_scale > 0 and len(model.hinges) > 0
+    if use_b:
+        eb, gb, hb = bending_energy(model, x, order)
+        energy += float(eb.sum())
+    vols = cavity_volumes(model, x)
+    energy -= float(p @ vols)
+    fg = model.mass[:, None] * model.gravity[None, :]
+    if forces is not None:
+        fg = fg + forces
+    energy -= float(np.einsum("ni,ni->", fg, x))
+    if inertia is not None:
+        xp, hstep = inertia
+        dx = x - xp
+        energy += float(0.5 / hstep**2 * np.einsum("n,ni,ni->", model.mass, dx, dx))
+    if order == 0:
+        return EnergyTerms(energy, np.zeros_like(x), None, vols, np.zeros((model.n_cavities,) + x.shape))
+    grad = _scatter_grad(n, model.triangles, gm)
+    if use_b:
+        grad += _scatter_grad(n, model.hinges, gb)
+    vg = cavity_volume_grads(model, x)
+    grad -= np.einsum("k,kni->ni", p, vg)
+    grad -= fg
+    if inertia is not None:
+        grad += model.mass[:, None] * (x - xp) / hstep**2
+    hess = None
+    if order >= 2:
+        vals = [hm.reshape(-1)]
+        if use_b:
+            vals.append(hb.reshape(-1))
+        for k, f in enumerate(model.cavities):
+            vals.append((-p[k] * mesh_volume_hess_blocks(x[f])).reshape(-1))
+        dg = np.zeros(3 * n)
+        if inertia is not None:
+            dg += np.repeat(model.mass, 3) / hstep**2
+        vals.append(dg)
+        hess = _assemble(model, np.concatenate(vals))
+    return EnergyTerms(energy, grad, hess, vols, vg)
+
+
+def _assemble(model: ShellModel, vals: np.ndarray) -> sp.csr_matrix:
+    pat = model._pattern
+    data = np.bincount(pat.slot, weights=vals[pat.keep], minlength=pat.nnz)
+    return sp.csr_matrix((data, pat.indices, pat.indptr), shape=(pat.n_free, pat.n_free))
+
+
+# ----------------------------------------------------------------------------- solver
+
+
+class _Attempt(NamedTuple):
+    x: np.ndarray
+    p: np.ndarray
+    converged: bool
+    iterations: int
+    residual: float
+
+
+def _factor_solve(A: sp.spmatrix, rhs: np.ndarray) -> np.ndarray | None:
+    try:
+        lu = spla.splu(A.tocsc(), permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True})
+        d = lu.solve(rhs)
+    except (RuntimeError, ValueError):
+        return None
+    if not np.all(np.isfinite(d)):
+        return None
+    return d
+
+
+def _newton(model: ShellModel, x0: np.ndarray, p0: np.ndarray, vtarget: np.ndarray,
+            forces: np.ndarray | None, inertia, opts: SolverOptions) -> _Attempt:
+    """Newton from ``x0`` for prescribed pressures (where ``vtarget`` is NaN) / volumes."""
+    pat = model._pattern
+    free = model.free
+    vc = np.nonzero(np.isfinite(vtarget))[0]  # volume-controlled cavities
+    nvc = len(vc)
+    x = x0.copy()
+    p = p0.copy()
+    tol_f = opts.rtol_force * model.force_scale
+    vscale = np.maximum(np.abs(vtarget[vc]) if nvc else np.zeros(0), model.h_char**3)
+    tol_v = opts.rtol_volume * vscale
+    # scale of the volume rows in the KKT merit (forces per volume error)
+    vrow = model.force_scale / model.h_char**3
+    shift = 0.0
+    dscale = 1.0
+    res = np.inf
+    for it in range(1, opts.max_iter + 1):
+        t = shell_energy(model, x, p, forces=forces, inertia=inertia, order=2)
+        g = t.grad.ravel()[free]
+        if not np.all(np.isfinite(g)) or not np.isfinite(t.energy):
+            return _Attempt(x, p, False, it, np.inf)
+        res = float(np.max(np.abs(g))) if g.size else 0.0
+        verr = t.volumes[vc] - vtarget[vc]
+        if res <= tol_f and np.all(np.abs(verr) <= tol_v):
+            return _Attempt(x, p, True, it - 1, res)
+        H = t.hess
+        dscale = float(np.mean(np.abs(H.diagonal()))) or 1.0
+        if nvc:
+            G = t.vol_grads[vc].reshape(nvc, -1)[:, free].T  # (n_free, nvc)
+        for attempt in range(12):
+            Hs = H
+            if shift > 0:
+                Hs = H + sp.diags(np.full(pat.n_free, shift * dscale))
+            if nvc == 0:
+                d = _factor_solve(Hs, -g)
+                ok = d is not None and float(g @ d) < -1e-14 * np.linalg.norm(g) * np.linalg.norm(d)
+                dp = np.zeros(0)
+            else:
+                K = sp.bmat([[Hs, sp.csr_matrix(-G)], [sp.csr_matrix(-G.T), None]], format="csc")
+                sol = _factor_solve(K, np.concatenate([-g, verr]))
+                ok = sol is not None
+                if ok:
+                    d, dp = sol[:pat.n_free], sol[pat.n_free:]
+            if ok:
+                break
+            shift = max(1e-8, shift * 10)
+        else:
+            return _Attempt(x, p, False, it, res)
+        shift = shift * 0.1 if shift > 1e-8 else 0.0
+        # line search
+        def merit(xt, pt, terms=None):
+            if nvc == 0:
+                return shell_energy(model, xt, pt, forces=forces, inertia=inertia, order=0).energy
+            tt = shell_energy(model, xt, pt, forces=forces, inertia=inertia, order=1)
+            gg = tt.grad.ravel()[free]
+            vv = (tt.volumes[vc] - vtarget[vc]) * vrow
+            return float(gg @ gg + vv @ vv)
+
+        if nvc == 0:
+            m0 = t.energy
+            slope = float(g @ d)
+        else:
+            m0 = float(g @ g + (verr * vrow) @ (verr * vrow))
+            slope = -2.0 * m0
+        alpha = 1.0
+        accepted = False
+        for _ in range(30):
+            xt = x.copy()
+            xt.reshape(-1)[free] += alpha * d
+            pt = p.copy()
+            if nvc:
+                pt[vc] += alpha * dp
+            mt = merit(xt, pt)
+            if np.isfinite(mt) and mt <= m0 + 1e-4 * alpha * slope:
+                accepted = True
+                break
+            alpha *= 0.5
+        if not accepted:
+            # accept a tiny step only if it does not make things worse; else give up
+            if np.isfinite(mt) and mt <= m0:
+                pass
+            else:
+                shift = max(shift * 100, 1e-4)
+                continue
+        x, p = xt, pt
+    t = shell_energy(model, x, p, forces=forces, inertia=inertia, order=1)
+    g = t.grad.ravel()[free]
+    res = float(np.max(np.abs(g))) if g.size else 0.0
+    verr = t.volumes[vc] - vtarget[vc]
+    conv = bool(res <= tol_f and np.all(np.abs(verr) <= tol_v))
+    return _Attempt(x, p, conv, opts.max_iter, res)
+
+
+def _check_inputs(model: ShellModel, inputs: ShellInputs) -> tuple[np.ndarray, np.ndarray]:
+    k = model.n_cavities
+    p = np.asarray(inputs.pressures, dtype=np.float64).reshape(-1)
+    if p.shape != (k,):
+        raise ConfigError(f"pressures must have shape ({k},), got {p.shape}")
+    v = np.full(k, np.nan) if inputs.volumes is None else np.asarray(inputs.volumes, dtype=np.float64).reshape(-1)
+    if v.shape != (k,):
+        raise ConfigError(f"volumes must have shape ({k},), got {v.shape}")
+    if np.any(~np.isfinite(p) & ~np.isfinite(v)):
+        raise ConfigError("a pressure-controlled cavity needs a finite pressure")
+    if np.any(np.isfinite(v) & (v <= 0)):
+        raise ConfigError("prescribed volumes must be positive")
+    for name, arr in (("forces", inputs.forces), ("prescribed", inputs.prescribed)):
+        if arr is not None and np.shape(arr) != (model.n_nodes, 3):
+            raise ConfigError(f"{name} must be ({model.n_nodes}, 3)")
+    return np.where(np.isfinite(v), np.nan, p), v
+
+
+def shell_step(model: ShellModel, state: ShellState, inputs: ShellInputs,
+               options: SolverOptions = SolverOptions()) -> ShellStepResult:
+    """Advance to equilibrium under ``inputs`` (quasi-static), or one implicit-Euler step (``options.dt``).
+
+    Warm-starts from ``state``. On failure the increment from the state's pressures / volumes /
+    prescribed positions to the inputs' is split into 2, 4, ... ``options.max_substeps``
+    substeps. The returned ``converged`` is False when that did not help either.
+    """
+    p_in, v_in = _check_inputs(model, inputs)
+    fixed = model.fixed
+    x_start = state.x.copy()
+    presc_end = x_start[fixed] if inputs.prescribed is None else np.asarray(inputs.prescribed, float)[fixed]
+    presc_start = x_start[fixed]
+    p_start = np.asarray(state.pressures, dtype=np.float64).copy()
+    v_start = np.asarray(state.volumes, dtype=np.float64).copy()
+    dyn = options.dt > 0
+    n_sub = 1
+    total_it = 0
+    last = None
+    best = None
+    while n_sub <= options.max_substeps:
+        x = x_start.copy()
+        p = p_start.copy()
+        vel = np.asarray(state.v, dtype=np.float64).copy()
+        ok = True
+        for s in range(1, n_sub + 1):
+            a = s / n_sub
+            x_prev = x.copy()
+            x[fixed] = (1 - a) * presc_start + a * presc_end
+            p_tgt = np.where(np.isfinite(p_in), (1 - a) * p_start + a * np.nan_to_num(p_in), np.nan)
+            v_tgt = np.where(np.isfinite(v_in), (1 - a) * v_start + a * np.nan_to_num(v_in), np.nan)
+            pp = np.where(np.isfinite(p_tgt), p_tgt, p)
+            inertia = None
+            if dyn:
+                h = options.dt / n_sub
+                x_pred = x_prev + h * vel
+                x_pred[fixed] = x[fixed]
+                x_guess = x_pred.copy()
+                inertia = (x_pred, h)
+            else:
+                x_guess = x
+            att = _newton(model, x_guess, pp, v_tgt, inputs.forces, inertia, options)
+            total_it += att.iterations
+            last = att
+            if not att.converged:
+                ok = False
+                if best is None or (s - 1) / n_sub > best[0] / best[1]:
+                    best = (s - 1, n_sub, x.copy(), p.copy(), vel.copy(), att.residual)
+                break
+            if dyn:
+                vel = (att.x - x_prev) / h
+            x, p = att.x, att.p
+        if ok:
+            v_new = vel if dyn else np.zeros_like(x)
+            st = ShellState(x, v_new, p, cavity_volumes(model, x))
+            return ShellStepResult(st, True, total_it, last.residual, n_sub)
+        n_sub *= 2
+        log.debug("shell_step: retrying with %d substeps", n_sub)
+    # report the last equilibrium reached (its pressures / volumes tell how far the load got)
+    _, nb, x, p, vel, resid = best
+    st = ShellState(x, vel if dyn else np.zeros_like(x), p, cavity_volumes(model, x))
+    log.warning("shell_step did not converge (residual %.3g N after %d iterations)", resid, total_it)
+    return ShellStepResult(st, False, total_it, resid, nb)
+
+
+def solve_static(model: ShellModel, inputs: ShellInputs, state: ShellState | None = None,
+                 options: SolverOptions = SolverOptions()) -> ShellStepResult:
+    """Quasi-static equilibrium under ``inputs``, warm-started from ``state`` (default: rest)."""
+    st = shell_rest_state(model) if state is None else state
+    return shell_step(model, st, inputs, SolverOptions(options.rtol_force, options.rtol_volume,
+                                                       options.max_iter, options.max_substeps, 0.0))

@@ -1,0 +1,111 @@
+"""Fine-tuning: the per-channel adapter must recover a gain/offset domain shift."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from softsense.errors import ConfigError, LayoutMismatchError
+from softsense.learn.finetune import finetune, fraction_indices
+from softsense.learn.models import make_model
+from softsense.learn.spec import bezier_spec
+
+torch.set_num_threads(1)
+
+SPEC = bezier_spec((2, 2))  # D = 12
+_M = np.random.default_rng(0).normal(size=(12, 3))
+_P = np.random.default_rng(1).normal(size=(12, 3))
+GAIN = np.random.default_rng(2).uniform(0.6, 1.4, size=12)
+OFFSET = np.random.default_rng(3).uniform(-60, 60, size=12)
+
+
+def domain(n, seed, real=False):
+    """Windows (n, 3, 12) raw counts and targets (n, 12): a smooth map of 3 latent variables."""
+    rng = np.random.default_rng(seed)
+    z = rng.uniform(-1, 1, size=(n, 3))
+    s = 500 + 150 * np.tanh(z @ _M.T)
+    if real:
+        s = s * GAIN + OFFSET
+    x = s[:, None, :] + rng.normal(scale=1.0, size=(n, 3, 12))
+    y = 0.01 * np.tanh(z @ _P.T)
+    return x.astype(np.float32), y
+
+
+def rmse(est, x, y):
+    return float(np.sqrt(((est.predict(x) - y) ** 2).mean()))
+
+
+@pytest.fixture(scope="module")
+def pretrained():
+    x, y = domain(3000, 10)
+    xv, yv = domain(500, 11)
+    est = make_model("fnn", seed=0, max_epochs=60, patience=60, lr=3e-3, num_threads=1)
+    return est.fit(x, y, spec=SPEC, X_val=xv, Y_val=yv)
+
+
+def test_adapter_recovers_gain_offset_shift(pretrained):
+    xs, ys = domain(1000, 20)
+    xr, yr = domain(1000, 21, real=True)
+    e_sim = rmse(pretrained, xs, ys)
+    e_real = rmse(pretrained, xr, yr)
+    assert e_real > 4 * e_sim  # the shift matters
+    xft, yft = domain(300, 22, real=True)
+    before = pretrained.predict(xr[:5])
+    ad, summ = finetune(pretrained, xft, yft, strategy="adapter", epochs=60, seed=0)
+    np.testing.assert_array_equal(pretrained.predict(xr[:5]), before)  # input model untouched
+    e_ad = rmse(ad, xr, yr)
+    assert e_ad - e_sim < 0.25 * (e_real - e_sim)
+    assert summ.n_trainable == 24 and summ.gain.shape == (12,)
+    # folded into the normalisation: the net's buffers equal the estimator's statistics
+    np.testing.assert_allclose(ad.net_.input_std.numpy(), ad.input_std_, rtol=1e-6)
+    np.testing.assert_allclose(ad.net_.input_mean.numpy(), ad.input_mean_, rtol=1e-6)
+    assert ad.training_info_["finetune"]["strategy"] == "adapter"
+    # output normalisation is the pre-trained one
+    np.testing.assert_array_equal(ad.output_mean_, pretrained.output_mean_)
+
+
+def test_adapter_starts_at_identity(pretrained):
+    # lr = 0: the adapter stays at gain 1, offset 0 and folding it changes nothing
+    x, y = domain(200, 50, real=True)
+    ad, summ = finetune(pretrained, x, y, strategy="adapter", epochs=1, lr=0.0)
+    np.testing.assert_allclose(summ.gain, 1.0)
+    np.testing.assert_allclose(summ.offset, 0.0)
+    np.testing.assert_allclose(ad.predict(x), pretrained.predict(x), rtol=1e-5, atol=1e-7)
+
+
+def test_heads_and_full_reduce_the_gap(pretrained):
+    xr, yr = domain(1000, 31, real=True)
+    xft, yft = domain(300, 32, real=True)
+    e_real = rmse(pretrained, xr, yr)
+    hd, sh = finetune(pretrained, xft, yft, strategy="heads", epochs=30, seed=0)
+    assert sh.n_trainable == 50 * 12 + 12  # head weight + bias only
+    np.testing.assert_array_equal(hd.net_.hidden.weight.detach().numpy(),
+                                  pretrained.net_.hidden.weight.detach().numpy())
+    assert rmse(hd, xr, yr) < e_real
+    fu, sf = finetune(pretrained, xft, yft, strategy="full", epochs=30, lr=1e-3, seed=0)
+    assert sf.n_trainable == sum(p.numel() for p in pretrained.net_.parameters())
+    assert rmse(fu, xr, yr) < e_real
+    np.testing.assert_array_equal(fu.input_mean_, pretrained.input_mean_)
+
+
+def test_refuses_bad_inputs(pretrained):
+    x, y = domain(20, 40)
+    with pytest.raises(ConfigError):
+        finetune(pretrained, x, y, strategy="magic")
+    with pytest.raises(LayoutMismatchError):
+        finetune(pretrained, x[:, :, :6], y)
+    with pytest.raises(LayoutMismatchError):
+        finetune(pretrained, x, y[:, :6])
+    lin = make_model("mvlr").fit(x, y, spec=SPEC)
+    with pytest.raises(ConfigError, match="torch"):
+        finetune(lin, x, y)
+
+
+def test_fraction_indices_are_prefixes():
+    ep = np.array(["a"] * 10 + ["b"] * 5)
+    idx = fraction_indices(ep, 0.2)
+    assert idx.tolist() == [0, 1, 10]
+    assert fraction_indices(ep, 1.0).tolist() == list(range(15))
+    with pytest.raises(ConfigError):
+        fraction_indices(ep, 0.0)
