@@ -53,6 +53,102 @@ def _metadata_chunks(metadata: Any) -> list[str]:
     return chunks
 
 
+def _check_structure(path: Path) -> None:
+    """Walk the C3D header and parameter section; FormatError where they are inconsistent.
+
+    ezc3d (C++) can crash the process on a corrupted parameter section, so the structure is
+    checked in Python first: every entry's name, offset, type, dimensions and description
+    must lie inside the parameter section, description lengths must be < 128 (ezc3d reads
+    them as signed bytes), group ids must be unique and every parameter must belong to a group.
+    """
+    import struct
+
+    data = path.read_bytes()
+    if len(data) < 512:
+        raise FormatError(path, "C3D file shorter than its 512-byte header", expected="a C3D header block")
+    pblock = data[0]
+    if pblock < 2:
+        raise FormatError(path, f"C3D parameter block number {pblock}", expected=">= 2")
+    start = (pblock - 1) * 512
+    if start + 4 > len(data):
+        raise FormatError(path, "C3D file truncated before its parameter section")
+    proc = data[start + 3]
+    if proc not in (84, 85, 86):
+        raise FormatError(path, f"C3D processor type {proc}", expected="84 (Intel), 85 (DEC) or 86 (MIPS)")
+    end = min(len(data), start + max(1, data[start + 2]) * 512)
+    i16 = ">h" if proc == 86 else "<h"
+    groups: set[int] = set()
+    groups_seen: set[int] = set()
+    group_names: dict[str, int] = {}
+    entries: dict[tuple[int, str], tuple[int, list[int], int]] = {}
+    params: list[tuple[int, int]] = []
+    pos = start + 4
+    while True:
+        if pos + 2 > end:
+            raise FormatError(path, f"C3D parameter section runs past its end at byte {pos}")
+        nchars = abs(struct.unpack_from("b", data, pos)[0])
+        gid = struct.unpack_from("b", data, pos + 1)[0]
+        if nchars == 0:
+            break
+        name_end = pos + 2 + nchars
+        if name_end + 2 > end:
+            raise FormatError(path, f"C3D parameter name runs past the section at byte {pos}")
+        nxt = struct.unpack_from(i16, data, name_end)[0]
+        body = name_end + 2
+        stop = name_end + nxt if nxt > 0 else end
+        if nxt < 0 or stop > end or (nxt > 0 and stop <= body):
+            raise FormatError(path, f"C3D parameter entry at byte {pos} has a bad offset {nxt}")
+        if gid < 0:
+            groups.add(-gid)
+            if body + 1 > stop or data[body] > 127 or body + 1 + data[body] > stop:
+                raise FormatError(path, f"C3D group entry at byte {pos} overruns its offset")
+            if -gid in groups_seen:
+                raise FormatError(path, f"C3D group id {-gid} defined twice (byte {pos})")
+            groups_seen.add(-gid)
+            group_names[data[pos + 2:name_end].decode("latin-1").upper()] = -gid
+        elif gid > 0:
+            if body + 2 > stop:
+                raise FormatError(path, f"C3D parameter entry at byte {pos} overruns its offset")
+            typ = struct.unpack_from("b", data, body)[0]
+            ndim = data[body + 1]
+            if typ not in (-1, 1, 2, 4) or ndim > 7 or body + 2 + ndim > stop:
+                raise FormatError(path, f"C3D parameter at byte {pos}: type {typ}, {ndim} dimensions")
+            size = abs(typ)
+            for d in data[body + 2:body + 2 + ndim]:
+                size *= d
+            dend = body + 2 + ndim + size
+            if dend + 1 > stop or data[dend] > 127 or dend + 1 + data[dend] > stop:
+                raise FormatError(path, f"C3D parameter at byte {pos}: data overruns the entry")
+            params.append((pos, gid))
+            pname = data[pos + 2:name_end].decode("latin-1").upper()
+            entries[(gid, pname)] = (typ, list(data[body + 2:body + 2 + ndim]), body + 2 + ndim)
+        else:
+            raise FormatError(path, f"C3D parameter entry at byte {pos} has group id 0")
+        if nxt == 0:
+            break
+        pos = stop
+    for at, gid in params:
+        if gid not in groups:
+            raise FormatError(path, f"C3D parameter at byte {at} belongs to no group (id {gid})")
+    # ezc3d scales analogs with ANALOG:SCALE and ANALOG:OFFSET and crashes when they are absent
+    # or shorter than ANALOG:USED.
+    analog_per_frame = struct.unpack_from(i16, data, 4)[0]
+    if analog_per_frame:
+        g = group_names.get("ANALOG")
+        used = entries.get((g, "USED")) if g else None
+        if used is None or used[0] != 2 or used[2] + 2 > end:
+            raise FormatError(path, "C3D file has analog data but no ANALOG:USED", expected="ANALOG:USED (int)")
+        n_used = struct.unpack_from(i16, data, used[2])[0]
+        for name in ("SCALE", "OFFSET"):
+            e = entries.get((g, name))
+            count = 1
+            for d in (e[1] if e else []):
+                count *= d
+            if e is None or count < n_used or e[0] == -1:
+                raise FormatError(path, f"C3D ANALOG:{name} is missing or shorter than ANALOG:USED = {n_used}",
+                                  expected=f"{n_used} numeric values")
+
+
 def is_c3d(path: str | Path) -> bool:
     """True if the file looks like a C3D file (byte 2 of the header is 0x50; never raises)."""
     try:
@@ -84,6 +180,7 @@ def read_c3d(path: str | Path) -> Capture:
         raise FormatError(path, "no such file")
     if not is_c3d(path):
         raise FormatError(path, "not a C3D file", line=None, expected="a C3D header (byte 2 = 0x50)")
+    _check_structure(path)
     try:
         c = ezc3d.c3d(str(path), extract_forceplat_data=False)
     except Exception as exc:  # noqa: BLE001 - ezc3d raises RuntimeError/IndexError/... on bad files

@@ -44,7 +44,7 @@ from softsense import __version__
 from softsense._io import atomic_open
 from softsense.capture.types import Analogs, Capture, Markers
 from softsense.errors import FormatError
-from softsense.provenance import to_json
+from softsense.provenance import provenance, to_json
 
 __all__ = ["read_nexus", "write_nexus", "sidecar_path", "nexus_sections", "SECTION_TITLES"]
 
@@ -116,6 +116,17 @@ def _find_sections(lines: list[str]) -> list[_Section]:
             end += 1
         out.append(_Section(title, i, end))
     return out
+
+
+def _check_stray(path: Path, lines: list[str], secs: list[_Section]) -> None:
+    """Only blank lines may follow a section's terminating blank line until the next title."""
+    for k, sec in enumerate(secs):
+        stop = secs[k + 1].title_line if k + 1 < len(secs) else len(lines)
+        for j in range(sec.end, stop):
+            if not _is_blank(lines[j]):
+                raise FormatError(path, f"unexpected row after the end of the {sec.title} section "
+                                        f"(a blank line at line {sec.end + 1} ended it)", line=j + 1,
+                                  expected="only blank lines between sections")
 
 
 def nexus_sections(path: str | Path) -> list[str]:
@@ -210,7 +221,7 @@ def _parse_block(path: Path, lines: list[str], start: int, end: int, ncols: int,
             arr = np.loadtxt(io.StringIO(text), delimiter=",", dtype=np.float64, comments=None, ndmin=2)
             if arr.shape != (len(chunk), ncols):
                 raise ValueError("shape")
-        except ValueError:
+        except (ValueError, TypeError, OverflowError):
             arr = _slow_parse(path, chunk, start + c0, ncols)
         parts.append(arr)
     return np.concatenate(parts, axis=0) if len(parts) > 1 else parts[0]
@@ -373,7 +384,9 @@ def read_nexus(path: str | Path | Sequence[str | Path], *, require: str = "any")
     found: list[tuple[Path, list[str], _Section]] = []
     for p in paths:
         lines = _read_lines(p)
-        secs = [s for s in _find_sections(lines) if s.title in ("Devices", "Trajectories")]
+        all_secs = _find_sections(lines)
+        _check_stray(p, lines, all_secs)
+        secs = [s for s in all_secs if s.title in ("Devices", "Trajectories")]
         if not secs:
             raise FormatError(p, "no Trajectories or Devices section", line=1,
                               expected="a title line 'Trajectories' or 'Devices'")
@@ -414,6 +427,9 @@ def read_nexus(path: str | Path | Sequence[str | Path], *, require: str = "any")
         if md:
             metadata.update(md)
     source = str(paths[0]) if len(paths) == 1 else ";".join(str(p) for p in paths)
+    log.debug("read %s: %s markers x %s frames, %s channels x %s samples", source,
+              None if markers is None else len(markers.names), None if markers is None else markers.n_frames,
+              None if analogs is None else analogs.n_channels, None if analogs is None else analogs.n_samples)
     return Capture(markers=markers, analogs=analogs, metadata=metadata, source=source)
 
 
@@ -472,7 +488,7 @@ def _section_trajectories(markers: Markers, newline: str) -> str:
     head = [
         "Trajectories" + "," * (width - 1),
         f"{markers.rate:.12g}" + "," * (width - 1),
-        ",," + ",".join(f"{n},," for n in markers.names)[:-2],
+        ",," + ",".join(f"{n},," for n in markers.names),
         "Frame,Sub Frame" + ",X,Y,Z" * m,
         ",," + ",".join(["mm"] * (3 * m)),
     ]
@@ -488,6 +504,8 @@ def _write_sidecar(csv_path: Path, capture: Capture) -> None:
         "format_version": 1,
         "softsense_version": __version__,
         "metadata": dict(capture.metadata),
+        "provenance": provenance(tool="softsense.capture.write_nexus", seed=capture.metadata.get("seed"),
+                                 config=capture.metadata.get("config")),
     }
     with atomic_open(sidecar_path(csv_path), "w", encoding="utf-8") as fh:
         fh.write(to_json(rec))

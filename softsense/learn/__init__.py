@@ -9,7 +9,7 @@ Public names
 Targets: ``TargetSpec``, ``rigid_spec``, ``bezier_spec``, ``make_spec``, ``spec_from_info``.
 Models (one estimator contract, see :mod:`softsense.learn.models`): ``Estimator``,
 ``FitProgress``, ``MODEL_TYPES``, ``make_model``, ``model_class``, ``LSTMModel``, ``FNNModel``,
-``SVRModel``, ``NystroemSVRModel``, ``MVLRModel``.
+``SVRModel``, ``NystroemSVRModel``, ``MVLRModel``; ``synthetic_problem`` (test/bench data).
 Model directory: ``save_model``, ``load_model``, ``read_model_info``, ``check_compatible``,
 ``describe_layout``, ``export_torchscript``, ``load_weight_arrays``.
 Numpy predictors (no torch/sklearn): ``predict_npz``, ``numpy_forward``, ``make_numpy_forward``.
@@ -26,6 +26,7 @@ __all__ = [
     # models
     "Estimator", "FitProgress", "MODEL_TYPES", "make_model", "model_class",
     "LSTMModel", "FNNModel", "SVRModel", "NystroemSVRModel", "MVLRModel",
+    "SyntheticProblem", "synthetic_problem",
     # training
     "TrainResult",
     # model directory
@@ -39,7 +40,7 @@ _WHERE = {
     "TargetSpec": "spec", "rigid_spec": "spec", "bezier_spec": "spec", "make_spec": "spec",
     "spec_from_info": "spec",
     "Estimator": "models", "FitProgress": "models", "MODEL_TYPES": "models", "make_model": "models",
-    "model_class": "models",
+    "model_class": "models", "SyntheticProblem": "models", "synthetic_problem": "models",
     "LSTMModel": "models_torch", "FNNModel": "models_torch",
     "SVRModel": "models_sklearn", "NystroemSVRModel": "models_sklearn", "MVLRModel": "models_sklearn",
     "TrainResult": "training",

@@ -26,7 +26,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from softsense._io import atomic_open
+from softsense._io import atomic_open, atomic_path
 from softsense.errors import ConfigError, FormatError, LayoutMismatchError
 from softsense.provenance import provenance, to_json
 from softsense.shape.metrics import (
@@ -233,10 +233,11 @@ class EvaluationResult(NamedTuple):
         errors = {k: _nan_array(v) for k, v in a["errors"].items()}
         summary = {k: summarize_errors(v) for k, v in errors.items()}
         uv = None if a.get("uv") is None else _nan_array(a["uv"])
-        D = len(d["target_names"])
+        y_pred, y_true = _nan_array(a["y_pred"]), _nan_array(a["y_true"])
+        if y_pred.ndim != 2 or y_pred.shape != y_true.shape:
+            raise FormatError(source, f"predictions {y_pred.shape} and targets {y_true.shape} are not (N, D)")
         return cls(d["model_type"], d["robot"], d["target_type"], tuple(d["grid"]), d["split"],
-                   tuple(d["channels"]), errors, summary,
-                   _nan_array(a["y_pred"]).reshape(-1, D), _nan_array(a["y_true"]).reshape(-1, D),
+                   tuple(d["channels"]), errors, summary, y_pred, y_true,
                    _nan_array(a["t"]), np.array(a["episode"], dtype=str), uv,
                    tuple(d["marker_names"]), tuple(d["target_names"]), dict(d.get("info") or {}))
 
@@ -253,7 +254,10 @@ def _jsonable(obj: Any) -> Any:
 
 
 def _nan_array(x) -> np.ndarray:
-    """Nested lists with None (JSON null) -> float64 array with NaN."""
+    """Nested lists with None (JSON null), or an array -> float64 array with NaN."""
+    if isinstance(x, np.ndarray):
+        return x.astype(np.float64)
+
     def conv(v):
         if isinstance(v, list):
             return [conv(w) for w in v]
@@ -352,10 +356,27 @@ def evaluate_model(model: Any, dataset: Any, split: str = "test", *, channels: S
 
 
 def save_result(result: EvaluationResult, path: str | Path, *, arrays: bool = True) -> Path:
-    """Write a result as JSON (atomically). Returns the path."""
+    """Write a result: ``path`` (JSON: summaries, layout, provenance) and, with ``arrays``, the
+    per-frame arrays beside it in ``<stem>.npz`` (numpy, no pickles; the JSON names it).
+
+    Both are written atomically, the NPZ first, so a JSON never points to a missing file.
+    Returns the JSON path.
+    """
     path = Path(path)
+    d = result.to_dict(arrays=False)
+    if arrays:
+        npz = path.with_suffix(".npz")
+        blobs = {f"errors__{k}": np.asarray(v, dtype=np.float64) for k, v in result.errors.items()}
+        blobs.update(y_pred=result.y_pred, y_true=result.y_true, t=result.t,
+                     episode=np.asarray(result.episode).astype(str))
+        if result.uv is not None:
+            blobs["uv"] = np.asarray(result.uv, dtype=np.float64)
+        with atomic_path(npz, suffix=".npz") as tmp:
+            with open(tmp, "wb") as fh:
+                np.savez_compressed(fh, **blobs)
+        d["arrays_file"] = npz.name
     with atomic_open(path, "w") as fh:
-        json.dump(result.to_dict(arrays=arrays), fh)
+        json.dump(d, fh, indent=1)
     return path
 
 
@@ -364,8 +385,19 @@ def load_result(path: str | Path) -> EvaluationResult:
     path = Path(path)
     try:
         d = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise FormatError(path, f"cannot read evaluation result: {exc}") from exc
     if not isinstance(d, dict):
         raise FormatError(path, "not a softsense evaluation result")
+    if "arrays" not in d and d.get("arrays_file"):
+        npz = path.parent / str(d["arrays_file"])
+        try:
+            with np.load(npz, allow_pickle=False) as z:
+                a = {k: z[k] for k in z.files}
+        except (OSError, ValueError) as exc:
+            raise FormatError(npz, f"cannot read the result's arrays: {exc}") from exc
+        d = dict(d)
+        d["arrays"] = {"errors": {k[len("errors__"):]: v for k, v in a.items() if k.startswith("errors__")},
+                       "y_pred": a.get("y_pred"), "y_true": a.get("y_true"), "t": a.get("t"),
+                       "episode": a.get("episode", np.zeros(0, str)).tolist(), "uv": a.get("uv")}
     return EvaluationResult.from_dict(d, source=str(path))

@@ -63,6 +63,8 @@ MODEL_FORMAT = "softsense-model"
 MODEL_FORMAT_VERSION = 1
 _OWN_FILES = ("model.json", "weights.safetensors", "weights.npz", "model.ts", "model.onnx")
 _REQUIRED_INFO = ("robot", "channels", "sensor_rate", "marker_rate")
+# fields provenance() sets itself (an old record passed back in, e.g. on re-save, must not clash)
+_PROVENANCE_OWN = ("softsense_version", "tool", "seed", "config", "created_utc", "python")
 
 
 def _sha256(path: Path) -> str:
@@ -207,7 +209,8 @@ def _build_info(est: Estimator, info: Mapping[str, Any]) -> dict[str, Any]:
         "metrics": dict(info.get("metrics", {}) or {}),
         "provenance": provenance(tool=str(info.get("tool", "softsense.learn.save_model")),
                                  config=info.get("config"), seed=getattr(est, "seed", None),
-                                 **dict(info.get("provenance", {}) or {})),
+                                 **{k: v for k, v in dict(info.get("provenance", {}) or {}).items()
+                                    if k not in _PROVENANCE_OWN}),
     }
 
 

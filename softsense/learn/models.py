@@ -22,8 +22,10 @@ one loop::
   float64 per output (target units), ``training_info_`` (dict, JSON-serialisable).
 
 Input normalisation: per channel over all N x W samples of the training windows. Output
-normalisation: per target over the training targets; a std below a tiny floor is replaced by
-1 (a constant input channel or target carries no scale). Torch models do not standardise the
+normalisation: per target over the training targets. A constant input channel (std below
+1e-6 counts) gets std 1; a target's std is floored at 1e-12 target units, so a constant target
+(e.g. the fixed x of a flat control net) is predicted as its mean up to a negligible error
+(a std of 1 there would scale the model's residual into metres). Torch models do not standardise the
 rotation entries (mean 0, std 1), which go through a tanh head.
 
 This module does not import torch or scikit-learn.
@@ -56,7 +58,7 @@ MODEL_TYPES: tuple[str, ...] = tuple(_REGISTRY)
 
 # std floors: below these a channel/target is treated as constant (std := 1)
 _INPUT_STD_FLOOR = 1e-6    # counts
-_OUTPUT_STD_FLOOR = 1e-12  # target units
+_OUTPUT_STD_FLOOR = 1e-12  # target units (a constant target gets this std, not 1)
 
 
 class FitProgress(NamedTuple):
@@ -65,8 +67,8 @@ class FitProgress(NamedTuple):
     Attributes
     ----------
     phase : ``"epoch"`` (torch models: one call per finished epoch, after its checkpoint is
-        written) or ``"output"`` (SVR: one call per fitted output regressor) or ``"fit"``
-        (single-step models: one call when done)
+        written), ``"output"`` (SVR: one call per fitted output regressor), ``"chunk"``
+        (Nystroem: one call per accumulated block of windows) or ``"fit"`` (MVLR: one call)
     step : number of finished steps (1-based)
     total : maximum number of steps (``max_epochs`` for torch models; training may stop earlier)
     train_loss : mean training loss of this step (normalised units; NaN where not computed)
@@ -176,7 +178,7 @@ class Estimator:
         in_std[in_std < _INPUT_STD_FLOOR] = 1.0
         out_mean = Y.mean(0)
         out_std = Y.std(0)
-        out_std[out_std < _OUTPUT_STD_FLOOR] = 1.0
+        out_std = np.maximum(out_std, _OUTPUT_STD_FLOOR)
         if not standardise_rotation:
             out_mean[spec.rotation_slice] = 0.0
             out_std[spec.rotation_slice] = 1.0
@@ -203,9 +205,17 @@ class Estimator:
     def predict(self, X) -> np.ndarray:  # pragma: no cover - abstract
         raise NotImplementedError
 
-    def save(self, directory: str | Path, *, info: dict[str, Any]) -> Path:
-        """Write the model directory (see :func:`softsense.learn.modeldir.save_model`)."""
+    def save(self, directory: str | Path, *, info: dict[str, Any] | None = None) -> Path:
+        """Write the model directory (see :func:`softsense.learn.modeldir.save_model`).
+
+        ``info`` gives the layout (robot, channels, rates, ...); it may be omitted for a model
+        that was loaded from a model directory (its ``model_info_`` is reused).
+        """
         from softsense.learn.modeldir import save_model
+        if info is None:
+            if not hasattr(self, "model_info_"):
+                raise ConfigError("save needs info= (robot, channels, sensor_rate, marker_rate, ...)")
+            info = self.model_info_
         return save_model(self, directory, info=info)
 
     @classmethod

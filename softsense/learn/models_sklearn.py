@@ -59,7 +59,8 @@ class _NpzModel(Estimator):
     def _prepare(self, X, Y, spec):
         X, Y = self._check_xy(X, Y, spec)
         self._set_normalisation(X, Y, spec, standardise_rotation=True)
-        x = self._normalise_x(X).astype(np.float64).reshape(X.shape[0], -1)
+        # float64 throughout: predict_npz evaluates in float64 too
+        x = ((X.astype(np.float64) - self.input_mean_) / self.input_std_).reshape(X.shape[0], -1)
         return x, self._normalise_y(Y)
 
     def _common_arrays(self) -> dict[str, np.ndarray]:

@@ -32,6 +32,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from softsense.errors import ConfigError, LayoutMismatchError
 from softsense.learn.models import Estimator
 from softsense.learn.spec import TargetSpec
 
@@ -163,11 +164,9 @@ class _TorchModel(Estimator):
         has_val = X_val is not None or Y_val is not None
         if has_val:
             if X_val is None or Y_val is None:
-                from softsense.errors import ConfigError
                 raise ConfigError("give both X_val and Y_val, or neither")
             X_val, Y_val = self._check_xy(X_val, Y_val, spec, "validation")
             if X_val.shape[1:] != X.shape[1:]:
-                from softsense.errors import LayoutMismatchError
                 raise LayoutMismatchError(f"validation windows are {X_val.shape[1]} x {X_val.shape[2]}, "
                                           f"training windows {X.shape[1]} x {X.shape[2]}")
         self._set_normalisation(X, Y, spec, standardise_rotation=False)
@@ -183,7 +182,9 @@ class _TorchModel(Estimator):
             val = (torch.from_numpy(self._normalise_x(X_val)),
                    torch.from_numpy(self._normalise_y(Y_val).astype(np.float32)))
         fingerprint = self._fingerprint(X, Y, X_val, Y_val)
-        with _threads(self.num_threads):
+        # training-local torch RNG (saved in / restored from checkpoints); the caller's is untouched
+        with _threads(self.num_threads), torch.random.fork_rng(devices=[]):
+            torch.manual_seed(int(self.seed))
             net = self._build_net(self.window_, self.n_channels_, spec.dim)
             self._set_net_normalisation(net)
             result = train_net(
@@ -255,7 +256,9 @@ class LSTMModel(_TorchModel):
     min_delta : required improvement of the validation loss (normalised units)
     weight_decay : Adam L2 weight decay
     num_threads : torch intra-op threads during fit/predict (None: leave torch's setting);
-        results are bit-reproducible for a fixed thread count
+        results are bit-reproducible for a fixed thread count (resume with the same count:
+        it is not part of the checkpoint's fingerprint, and another count may change the last
+        bits). On a loaded 2-core machine 1 thread is often faster than 2.
     seed : initial weights (``torch.manual_seed``) and minibatch shuffling
         (``numpy.random.default_rng(seed)``)
     """

@@ -203,8 +203,13 @@ class LSTMForward:
     """Prepared numpy forward pass of an ``lstm`` model (one layer, PyTorch gate semantics).
 
     ``LSTMForward(arrays)(X)``: X (B, W, C) or (W, C) raw counts -> (B, D) float64 SI targets.
-    Gate rows are reordered to (i, f, o, g) and the sigmoid gates pre-scaled by 0.5, so each time
-    step is one matrix product, one tanh over 4H values and the cell update.
+
+    Preparation: gate rows are reordered to (g, f, i, o); the sigmoid gates are pre-scaled by 0.5
+    (``sigmoid(a) = (1 + tanh(a/2)) / 2``) so one tanh covers all 4H gate values; the hidden
+    state is carried as ``2 h`` (the 1/2 folded into ``W_hh`` and the head); the input
+    normalisation is folded into ``W_ih`` and the bias. A single window (B = 1) runs on
+    preallocated 1-D buffers with no per-step allocation (about 9 numpy calls per time step), so
+    one instance must not be called from several threads at once.
     """
 
     def __init__(self, arrays: Mapping[str, np.ndarray]):
@@ -215,38 +220,68 @@ class LSTMForward:
         H = w_hh.shape[1]
         self.hidden = H
         self.n_channels = mean.shape[0]
-        order = np.r_[0:2 * H, 3 * H:4 * H, 2 * H:3 * H]  # i f o g
-        scale = np.r_[np.full(3 * H, 0.5), np.ones(H)]
+        order = np.r_[2 * H:3 * H, H:2 * H, 0:H, 3 * H:4 * H]  # g f i o
+        scale = np.r_[np.ones(H), np.full(3 * H, 0.5)]
         w_ih = w_ih[order] * scale[:, None]
         w_hh = w_hh[order] * scale[:, None]
         b = b[order] * scale
         w_ih_s = w_ih / std  # fold the input normalisation
-        self.w_ih_t = np.ascontiguousarray(w_ih_s.T)  # (C, 4H)
-        self.b = b - w_ih_s @ mean
-        self.w_hh_t = np.ascontiguousarray(w_hh.T)  # (H, 4H)
+        self.w_ih_t = np.ascontiguousarray(w_ih_s.T)         # (C, 4H)
+        self.b = b - w_ih_s @ mean                           # (4H,)
+        self.w_hh_t = np.ascontiguousarray(0.5 * w_hh.T)     # (H, 4H), acts on 2h
         self.head = _Head(arrays)
+        self.head.w_t = 0.5 * self.head.w_t                  # acts on 2h
+        # single-window buffers: U = [c | g f i o], T = [f c | i g], th = tanh(c), h2 = 2 h
+        self._U = np.zeros(5 * H)
+        self._T = np.zeros(2 * H)
+        self._th = np.zeros(H)
+        self._h2 = np.zeros(H)
+        U = self._U
+        self._v = (U[:H], U[H:], U[H:2 * H], U[2 * H:], U[2 * H:4 * H], U[0:2 * H], U[3 * H:4 * H],
+                   U[4 * H:], self._T[:H], self._T[H:])
+
+    def _single(self, x: np.ndarray) -> np.ndarray:
+        """x (W, C) float64 raw -> (1, D)."""
+        c, a, g, sig, fi, cg, i, o, T0, T1 = self._v
+        T, th, h2 = self._T, self._th, self._h2
+        P = x @ self.w_ih_t
+        P += self.b
+        # t = 0 (h = c = 0): c = i g, 2h = 2 o tanh(c)
+        np.tanh(P[0], out=a)
+        sig += 1.0                     # 2 sigmoid(f, i, o)
+        np.multiply(i, g, out=c)
+        c *= 0.5
+        np.tanh(c, out=th)
+        np.multiply(o, th, out=h2)
+        for t in range(1, P.shape[0]):
+            np.dot(h2, self.w_hh_t, out=a)
+            a += P[t]
+            np.tanh(a, out=a)
+            sig += 1.0
+            np.multiply(fi, cg, out=T)  # [2 f c, 2 i g]
+            np.add(T0, T1, out=c)
+            c *= 0.5
+            np.tanh(c, out=th)
+            np.multiply(o, th, out=h2)  # 2 h
+        return self.head(h2[None, :])
 
     def __call__(self, X: np.ndarray) -> np.ndarray:
         X = _as_batch(X, None, self.n_channels)
+        if X.shape[0] == 1:
+            return self._single(X[0])
         H = self.hidden
         B, W, _ = X.shape
         P = X @ self.w_ih_t  # (B, W, 4H)
         P += self.b
-        h = c = None
+        c = np.zeros((B, H))
+        h2 = np.zeros((B, H))
         for t in range(W):
-            a = P[:, t]
-            if h is not None:
-                a = a + h @ self.w_hh_t
+            a = P[:, t] + h2 @ self.w_hh_t
             np.tanh(a, out=a)
-            s = a[:, :3 * H]
-            s *= 0.5
-            s += 0.5
-            if c is None:
-                c = s[:, :H] * a[:, 3 * H:]
-            else:
-                c = s[:, H:2 * H] * c + s[:, :H] * a[:, 3 * H:]
-            h = s[:, 2 * H:3 * H] * np.tanh(c)
-        return self.head(h)
+            a[:, H:] += 1.0
+            c = 0.5 * (a[:, H:2 * H] * c + a[:, 2 * H:3 * H] * a[:, :H])
+            h2 = a[:, 3 * H:] * np.tanh(c)
+        return self.head(h2)
 
 
 def make_numpy_forward(arrays: Mapping[str, np.ndarray], model_type: str):

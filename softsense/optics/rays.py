@@ -138,12 +138,14 @@ class NumpyEngine:
 class Open3DEngine:
     """Open3D ``RaycastingScene`` (Embree, float32); open3d is imported on first use.
 
-    ``build`` creates a new scene (Open3D builds the BVH lazily at the first query, so the
-    first query after ``build`` carries the BVH cost). Parameters: ``nthreads`` (0 = all).
+    ``build`` creates a new scene. Open3D builds the BVH lazily at the first query; with
+    ``eager=True`` (default) ``build`` casts one dummy ray so that the BVH cost is paid (and
+    timed) in ``build``. Parameters: ``nthreads`` (0 = all cores).
     """
 
-    def __init__(self, *, nthreads: int = 0):
+    def __init__(self, *, nthreads: int = 0, eager: bool = True):
         self.nthreads = int(nthreads)
+        self.eager = bool(eager)
         self._scene = None
         self._empty = True
 
@@ -157,6 +159,8 @@ class Open3DEngine:
         if not self._empty:
             self._scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(v, dtype=np.float32)),
                                       o3d.core.Tensor(np.ascontiguousarray(f, dtype=np.uint32)))
+            if self.eager:
+                self._scene.test_occlusions(self._rays(np.zeros((1, 3)), np.ones((1, 3))), tnear=0.0, tfar=1e-9)
 
     def _rays(self, origins: np.ndarray, dirs: np.ndarray):
         r = np.empty((len(origins), 6), dtype=np.float32)

@@ -16,6 +16,7 @@ from softsense.errors import ConfigError
 from softsense.optics.transport import ChamberMesh
 
 __all__ = ["icosphere", "tube", "TubeGeometry", "heightfield_chamber", "box_chamber", "dome_chamber",
+           "JointScene", "joint_scene", "membrane_scene",
            "signed_volume", "merge"]
 
 
@@ -197,3 +198,42 @@ def dome_chamber(wx: float, wy: float, h_edge: float, bulge: float, **kw) -> Cha
     def hf(x, y):
         return h_edge + bulge * np.cos(np.pi * x / wx) ** 2 * np.cos(np.pi * y / wy) ** 2
     return heightfield_chamber(wx, wy, hf, **kw)
+
+
+class JointScene(NamedTuple):
+    """meshes : one tube per bellows (robot frame); top_pose : (4, 4) pose of the top frame."""
+
+    meshes: list
+    top_pose: np.ndarray
+
+
+def joint_scene(length: float = 0.05, bend: float = 0.0, bend_dir: float = 0.0, *, radius: float = 0.015,
+                centre_radius: float = 0.028, angles_deg=(90.0, 210.0, 330.0), **tube_kw) -> JointScene:
+    """Three constant-curvature bellows between a fixed bottom frame (z = 0) and a top frame.
+
+    length m : arc length of the joint's central axis; bend rad, bend_dir rad : as ``tube``.
+    Bellows i sits at ``centre_radius`` m, ``angles_deg[i]``; its length follows the common
+    curvature (l_i = length - bend * offset along the bend direction), so every tube ends on
+    the same top frame.
+    """
+    e_b = np.array([np.cos(bend_dir), np.sin(bend_dir), 0.0])
+    axis = tube(radius, length, bend, bend_dir, n_around=4, n_along=1)
+    meshes = []
+    for a in np.deg2rad(np.asarray(angles_deg, dtype=np.float64)):
+        c = centre_radius * np.array([np.cos(a), np.sin(a), 0.0])
+        li = length - bend * float(c @ e_b)
+        if li <= 0:
+            raise ConfigError("bend too large for this joint length")
+        meshes.append(tube(radius, li, bend, bend_dir, base=c, **tube_kw).mesh)
+    return JointScene(meshes, axis.top_pose)
+
+
+def membrane_scene(bulges=(0.0, 0.0, 0.0, 0.0), *, floor_depth: float = 0.015, width: float = 0.07,
+                   pitch: float = 0.075, n: int = 12, n_side: int = 3) -> list:
+    """Four module chambers (2 x 2, counter-clockwise from (-x, -y)): floors at z = -floor_depth,
+    sheet at z = 0 on the rim, bulging up by ``bulges[k]`` m at module k's centre."""
+    out = []
+    for (sx, sy), b in zip([(-1, -1), (1, -1), (1, 1), (-1, 1)], bulges):
+        c = (sx * pitch / 2, sy * pitch / 2, -floor_depth)
+        out.append(dome_chamber(width, width, floor_depth, float(b), n=n, n_side=n_side, center=c))
+    return out

@@ -39,7 +39,8 @@ from softsense.optics.rays import RayEngine, make_engine
 __all__ = [
     "ChamberMesh", "LedArray", "ReceiverArray", "SurfaceModel", "PatchGrouping", "Irradiance",
     "lobe_exponent", "group_faces", "face_geometry", "chamber_irradiance", "direct_irradiance",
-    "led_illuminance", "split_lens", "disc_points", "plan_chamber", "ChamberPlan",
+    "led_illuminance", "split_lens", "disc_points", "plan_chamber", "ChamberPlan", "inside_mask",
+    "subdivision_points",
 ]
 
 _EPS_T = 1e-6  # metres kept free at both ends of a visibility segment
@@ -329,7 +330,7 @@ def group_faces(vertices: np.ndarray, faces: np.ndarray, part: np.ndarray | None
 
 
 def _unit(d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    r = np.linalg.norm(d, axis=-1)
+    r = np.sqrt(np.einsum("...k,...k->...", d, d))
     return d / np.where(r > 0, r, 1.0)[..., None], r
 
 
@@ -358,9 +359,23 @@ class ChamberPlan(NamedTuple):
     finish: object
 
 
+def subdivision_points(level: int) -> np.ndarray:
+    """(4^level, 3) float64 barycentric centroids of the regular 4^level-fold triangle split."""
+    n = 2 ** int(level)
+    pts = []
+    for i in range(n):
+        for j in range(n - i):
+            pts.append(((i + 1 / 3) / n, (j + 1 / 3) / n))
+            if i + j <= n - 2:
+                pts.append(((i + 2 / 3) / n, (j + 2 / 3) / n))
+    uv = np.asarray(pts)
+    return np.stack([1 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]], axis=1)
+
+
 def plan_chamber(mesh: ChamberMesh, leds: LedArray, receivers: ReceiverArray, surfaces: SurfaceModel,
                  grouping: PatchGrouping | None = None, *, geometry: str = "faces",
-                 bounce: bool = True) -> ChamberPlan:
+                 bounce: bool = True, subdiv: int | str = "auto", element_angle: float = 0.1,
+                 max_level: int = 4) -> ChamberPlan:
     """Split the computation of ``chamber_irradiance`` into ray generation and evaluation, so
     several chambers can share one ray-engine build and one occlusion query."""
     if geometry not in ("faces", "patches"):
@@ -407,7 +422,41 @@ def plan_chamber(mesh: ChamberMesh, leds: LedArray, receivers: ReceiverArray, su
             el_part = part[grp.rep_face]
             el_patch = np.arange(P)
         else:
-            el_c, el_a, el_n, el_part, el_patch = cen, area, nin, part, fp
+            if subdiv == "auto":
+                # split a face until each piece subtends <= element_angle seen from the nearest
+                # LED or LDR: the gather integrand (beam lobe, 1/r^2) is then well resolved
+                # (only sources the face actually exchanges light with: in front of the LED /
+                # LDR face and facing it; coplanar mounting surfaces stay coarse)
+                dmin = np.full(len(f), np.inf)
+                for x, ax in zip(np.concatenate([leds.positions, receivers.positions]),
+                                 np.concatenate([leds.directions, receivers.normals])):
+                    dv = cen - x
+                    dd = np.sqrt(np.einsum("fk,fk->f", dv, dv))
+                    act = (dv @ ax > 0.02 * dd) & (-np.einsum("fk,fk->f", dv, nin) > 0.02 * dd)
+                    dmin = np.where(act, np.minimum(dmin, dd), dmin)
+                size = np.sqrt(2.0 * area)
+                with np.errstate(divide="ignore"):
+                    lev = np.ceil(np.log2(np.maximum(size / (np.maximum(dmin, 1e-9) * element_angle), 1.0)))
+                levels = np.clip(lev, 0, max_level).astype(np.int64)
+            else:
+                levels = np.full(len(f), int(subdiv), dtype=np.int64)
+            if levels.max(initial=0) == 0:
+                el_c, el_a, el_n, el_part, el_patch = cen, area, nin, part, fp
+            else:
+                cs, as_, ns, ps, qs = [], [], [], [], []
+                for k in np.unique(levels):
+                    idx = np.flatnonzero(levels == k)
+                    if k == 0:
+                        cs.append(cen[idx]); as_.append(area[idx]); ns.append(nin[idx])
+                        ps.append(part[idx]); qs.append(fp[idx])
+                        continue
+                    bary = subdivision_points(int(k))
+                    S = len(bary)
+                    cs.append(np.einsum("sj,fjk->fsk", bary, v[f[idx]]).reshape(-1, 3))
+                    as_.append(np.repeat(area[idx] / S, S)); ns.append(np.repeat(nin[idx], S, axis=0))
+                    ps.append(np.repeat(part[idx], S)); qs.append(np.repeat(fp[idx], S))
+                el_c, el_a, el_n = np.concatenate(cs), np.concatenate(as_), np.concatenate(ns)
+                el_part, el_patch = np.concatenate(ps), np.concatenate(qs)
         gp = rx_pts[:, : receivers.gather_points, :].reshape(-1, 3)  # (K*G, 3)
         G = receivers.gather_points
         gw = rx_w[:G] / rx_w[:G].sum()
@@ -485,15 +534,20 @@ def plan_chamber(mesh: ChamberMesh, leds: LedArray, receivers: ReceiverArray, su
 
 def chamber_irradiance(mesh: ChamberMesh, leds: LedArray, receivers: ReceiverArray, surfaces: SurfaceModel,
                        *, grouping: PatchGrouping | None = None, engine: str | RayEngine = "open3d",
-                       geometry: str = "faces", bounce: bool = True) -> Irradiance:
+                       geometry: str = "faces", bounce: bool = True, subdiv: int | str = "auto",
+                       element_angle: float = 0.1) -> Irradiance:
     """Illuminance (lux) at each LDR of one closed chamber: direct + first bounce.
 
     mesh : ChamberMesh (robot frame, metres); leds, receivers : in the same frame;
     surfaces : reflectance indexed by ``mesh.part``; grouping : visibility patches (None = per
-    face: exact but more rays); engine : name or RayEngine (rebuilt here for this mesh).
+    face: exact but more rays); engine : name or RayEngine (rebuilt here for this mesh);
+    subdiv : with geometry "faces", evaluate the gather at 4^subdiv points per face, or
+    "auto": per face, the level at which each piece subtends <= element_angle (rad) from the
+    nearest LED or LDR (coarse meshes under a narrow beam need it; fine meshes get level 0).
     Returns Irradiance of (K,) float64 lux arrays.
     """
-    plan = plan_chamber(mesh, leds, receivers, surfaces, grouping, geometry=geometry, bounce=bounce)
+    plan = plan_chamber(mesh, leds, receivers, surfaces, grouping, geometry=geometry, bounce=bounce, subdiv=subdiv,
+                        element_angle=element_angle)
     eng = make_engine(engine)
     eng.build(mesh.vertices, mesh.faces)
     vis = eng.occluded(plan.origins, plan.dirs, plan.tmax) if len(plan.tmax) else np.zeros(0, bool)
@@ -517,3 +571,19 @@ def _concat_meshes(meshes: Sequence[ChamberMesh]) -> tuple[np.ndarray, np.ndarra
         off += len(m.vertices)
     return np.concatenate(vs), np.concatenate(fs)
 
+
+
+def inside_mask(mesh: ChamberMesh, points: np.ndarray, *, engine: str | RayEngine = "open3d") -> np.ndarray:
+    """(N,) bool: are points (N, 3) m inside the closed outward mesh? (The first hit along a
+    fixed oblique ray is on a face whose outward normal points along the ray.) Use it to check
+    that a layout's sensors sit inside the simulator's chambers."""
+    eng = make_engine(engine)
+    eng.build(mesh.vertices, mesh.faces)
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    d = np.tile(np.array([0.2672612419, 0.5345224838, 0.8017837257]), (len(p), 1))
+    hit = eng.closest_hit(p, d)
+    _, _, nin = face_geometry(mesh.vertices, mesh.faces)
+    ok = hit.face >= 0
+    out = np.zeros(len(p), dtype=bool)
+    out[ok] = np.einsum("nk,nk->n", -nin[hit.face[ok]], d[ok]) > 0
+    return out

@@ -159,7 +159,7 @@ class VirtualDevice:
     source : a :class:`FrameSource`
     rate : samples per second (Hz)
     link : optional path of a symlink to the pty's slave (re-pointed on replug)
-    fmt : "binary" (protocol frames) or "csv" (line mode, with a ``# channels:`` line first)
+    fmt : "binary" (protocol frames) or "csv" (line mode; a ``# channels:`` line at open and every second)
     on_write : optional callback ``(seq_first, n, t_monotonic)`` after each write (benchmarks)
     seq0 : sequence number of the first frame
     """
@@ -198,7 +198,7 @@ class VirtualDevice:
             os.symlink(self.port, tmp)
             os.replace(tmp, self.link)
         if self.fmt == "csv":
-            self._write(("# channels: " + ",".join(self.source.channels) + "\n").encode())
+            self._write(self._csv_header())
         log.info("virtual device on %s", self.port)
 
     def _close_pty(self) -> None:
@@ -252,10 +252,20 @@ class VirtualDevice:
             raise
 
     def _encode(self, seq0: int, block: np.ndarray) -> bytes:
-        enc = encode_frame if self.fmt == "binary" else encode_csv_line
         period_us = 1e6 / self.rate
-        return b"".join(enc(seq0 + i, int(self._t0_us + (seq0 + i) * period_us), block[i])
-                        for i in range(block.shape[0]))
+        if self.fmt == "binary":
+            return b"".join(encode_frame(seq0 + i, int(self._t0_us + (seq0 + i) * period_us), block[i])
+                            for i in range(block.shape[0]))
+        every = max(1, int(self.rate))  # CSV: re-announce the channels once a second
+        out = []
+        for i in range(block.shape[0]):
+            if (seq0 + i) % every == 0:
+                out.append(self._csv_header())
+            out.append(encode_csv_line(seq0 + i, int(self._t0_us + (seq0 + i) * period_us), block[i]))
+        return b"".join(out)
+
+    def _csv_header(self) -> bytes:
+        return ("# channels: " + ",".join(self.source.channels) + "\n").encode()
 
     def send(self, n: int) -> int:
         """Generate and write the next ``n`` frames now; returns the number written."""

@@ -22,6 +22,7 @@ import importlib
 import json
 import logging
 import sys
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Sequence
@@ -140,7 +141,9 @@ def _load_torchscript(path: Path, spec: ModelSpec) -> Callable[[np.ndarray], np.
     import torch  # optional heavy dependency: imported on use
 
     try:
-        module = torch.jit.load(str(path), map_location="cpu")
+        with warnings.catch_warnings():  # torch 2.13 marks TorchScript deprecated; the format is ours
+            warnings.simplefilter("ignore", DeprecationWarning)
+            module = torch.jit.load(str(path), map_location="cpu")
     except Exception as exc:  # torch raises RuntimeError/ValueError variants
         raise FormatError(path, f"cannot load TorchScript: {exc}") from None
     module.eval()
@@ -231,3 +234,104 @@ def check_layout(spec: ModelSpec, n_channels: int, channels: Sequence[str] | Non
         raise LayoutMismatchError(
             f"the sensor stream's channels are {list(channels)} but the model expects {list(spec.channels)} "
             "(same names in this order)")
+
+
+def write_standin_model(model_dir: str | Path, *, kind: str = "fnn", target_type: str = "rigid",
+                        grid: tuple[int, int] = (5, 5), channels: Sequence[str] | None = None, window: int = 10,
+                        hidden: int = 50, seed: int = 0, robot: str | None = None) -> Path:
+    """Write an untrained stand-in model directory of the paper's sizes (benchmarks, tests, demos).
+
+    kind : "fnn" (W*C -> hidden sigmoid -> D), "lstm" (C -> hidden LSTM, last state -> D), both
+        exported as ``model.ts``; or "mvlr" (``weights.npz`` coef/intercept).
+    Outputs: rigid -> tanh on the 9 rotation entries, linear T around (0, 0, 0.06) m; bezier ->
+    control points around a flat 0.2 m x 0.2 m patch. Weights are seeded random, not trained.
+    Input normalisation (mean 512, std 100 counts) is baked into the TorchScript module.
+    """
+    model_dir = Path(model_dir)
+    model_dir.mkdir(parents=True, exist_ok=True)
+    channels = tuple(channels) if channels is not None else tuple(f"LDR{i + 1:02d}" for i in range(12))
+    c, w = len(channels), int(window)
+    if target_type == "rigid":
+        d, grid_ = 12, (0, 0)
+        y_mean = np.array([1, 0, 0, 0, 1, 0, 0, 0, 1, 0, 0, 0.06])
+        y_std = np.array([1.0] * 9 + [0.01, 0.01, 0.005])
+        names = [f"R{i}{j}" for i in range(3) for j in range(3)] + ["Tx", "Ty", "Tz"]
+    else:
+        grid_ = (int(grid[0]), int(grid[1]))
+        d = 3 * grid_[0] * grid_[1]
+        gx, gy = np.meshgrid(np.linspace(-0.1, 0.1, grid_[1]), np.linspace(-0.1, 0.1, grid_[0]))
+        y_mean = np.stack([gx, gy, np.zeros_like(gx)], axis=-1).ravel()
+        y_std = np.tile([0.002, 0.002, 0.01], grid_[0] * grid_[1])
+        names = [f"c{i}{j}_{a}" for i in range(grid_[0]) for j in range(grid_[1]) for a in "xyz"]
+    x_mean = np.full(c, 512.0)
+    x_std = np.full(c, 100.0)
+    meta = {"format": "softsense-model", "format_version": 1, "softsense_version": "standin",
+            "model_type": kind, "robot": robot or ("joint" if target_type == "rigid" else "membrane"),
+            "target_type": target_type, "grid": list(grid_), "channels": list(channels),
+            "channel_units": ["counts"] * c, "window": w, "sensor_rate": 1000.0, "marker_rate": 100.0,
+            "target_names": names, "input_norm": {"mean": x_mean.tolist(), "std": x_std.tolist()},
+            "output_norm": {"mean": y_mean.tolist(), "std": y_std.tolist()}, "layout_id": "standin",
+            "training": {"seed": seed, "epochs": 0, "note": "untrained stand-in"}, "metrics": {}}
+    if kind == "mvlr":
+        rng = np.random.default_rng(seed)
+        np.savez(model_dir / "weights.npz", coef=rng.normal(0, 0.05, (d, w * c)), intercept=np.zeros(d),
+                 x_mean=x_mean, x_std=x_std, y_mean=y_mean, y_std=y_std)
+    elif kind in ("fnn", "lstm"):
+        _write_torch_standin(model_dir / "model.ts", kind, c, w, d, hidden, seed, target_type == "rigid",
+                             x_mean, x_std, y_mean, y_std)
+    else:
+        raise ValueError(f"unknown stand-in kind {kind!r}")
+    (model_dir / "model.json").write_text(json.dumps(meta, indent=1))
+    return model_dir
+
+
+def _write_torch_standin(path: Path, kind: str, c: int, w: int, d: int, hidden: int, seed: int, rigid: bool,
+                         x_mean, x_std, y_mean, y_std) -> None:
+    import torch
+
+    torch.manual_seed(seed)
+    net = _StandinNet(kind, c, w, d, hidden, rigid)
+    for name, v in (("x_mean", x_mean), ("x_std", x_std), ("y_mean", y_mean), ("y_std", y_std)):
+        getattr(net, name).copy_(torch.as_tensor(v, dtype=torch.float32))
+    net.eval()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        torch.jit.script(net).save(str(path))
+
+
+def _standin_class():
+    import torch
+    from torch import nn
+
+    class StandinNet(nn.Module):
+        """(B, W, C) raw counts -> normalise -> FNN or LSTM -> heads -> de-normalise -> (B, D)."""
+
+        def __init__(self, kind: str, c: int, w: int, d: int, hidden: int, rigid: bool):
+            super().__init__()
+            self.is_lstm = kind == "lstm"
+            self.rigid = rigid
+            self.register_buffer("x_mean", torch.zeros(c))
+            self.register_buffer("x_std", torch.ones(c))
+            self.register_buffer("y_mean", torch.zeros(d))
+            self.register_buffer("y_std", torch.ones(d))
+            self.lstm = nn.LSTM(c, hidden, batch_first=True)
+            self.fc1 = nn.Linear(w * c, hidden)
+            self.out = nn.Linear(hidden, d)
+
+        def forward(self, x: torch.Tensor) -> torch.Tensor:
+            z = (x - self.x_mean) / self.x_std
+            if self.is_lstm:
+                seq, _ = self.lstm(z)
+                h = seq[:, -1, :]
+            else:
+                h = torch.sigmoid(self.fc1(z.reshape(z.shape[0], -1)))
+            y = self.out(h)
+            if self.rigid:
+                y = torch.cat([torch.tanh(y[:, :9]), y[:, 9:]], dim=1)
+            return y * self.y_std + self.y_mean
+
+    return StandinNet
+
+
+def _StandinNet(*args):  # noqa: N802 - a class factory (torch imported on use)
+    return _standin_class()(*args)

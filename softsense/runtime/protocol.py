@@ -241,6 +241,9 @@ class FrameDecoder:
         hdr = _HDR.unpack_from
         while True:
             if n - pos < 2:
+                if n - pos == 1 and buf[pos] != 0xA5:
+                    self._skip(1)
+                    pos += 1
                 break
             if buf[pos] != 0xA5 or buf[pos + 1] != 0x5A:
                 j = buf.find(SYNC, pos + 1)

@@ -194,7 +194,7 @@ class SerialReader:
         self.ring.append(frames, host_t, mono)
         self._frames += len(frames)
         self.first_frame.set()
-        for fn in self.listeners:
+        for fn in tuple(self.listeners):
             try:
                 fn(self.ring, first, len(frames), host_t, mono)
             except Exception:  # noqa: BLE001 - a listener must not kill the reader

@@ -32,6 +32,7 @@ bend and open on the outer side. The two end caps are the frames.
 from __future__ import annotations
 
 import logging
+import os
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, NamedTuple
 
@@ -47,6 +48,7 @@ __all__ = [
     "BellowsLaws",
     "BellowsSamples",
     "fit_bellows_laws",
+    "laws_to_config",
     "axial_force",
     "bending_moment",
     "free_elongation",
@@ -371,6 +373,25 @@ def fit_bellows_laws(samples: BellowsSamples, *, free_length: float, torsion_sti
         raise FitError(f"fitted laws are invalid: {exc}") from exc
 
 
+def laws_to_config(laws: BellowsLaws) -> dict[str, float]:
+    """The ``[mechanics.laws]`` table (file units: mm, kPa, degrees) that reproduces ``laws``.
+
+    ``free_length`` is not part of it (it is ``[mechanics] bellows_free_length_mm``).
+    """
+    deg = np.pi / 180.0
+    return {
+        "axial_stiffness_N_per_mm": laws.axial_stiffness * 1e-3,
+        "axial_cubic": laws.axial_cubic,
+        "axial_pressure_stiffening_N_per_mm_per_kPa": laws.axial_pressure_stiffening,
+        "area_eff_mm2": laws.area_eff * 1e6,
+        "area_slope": laws.area_slope,
+        "bending_stiffness_Nmm_per_deg": laws.bending_stiffness * 1e3 * deg,
+        "bending_pressure_stiffening_Nmm_per_deg_per_kPa": laws.bending_pressure_stiffening * 1e6 * deg,
+        "torsion_stiffness_Nmm_per_deg": laws.torsion_stiffness * 1e3 * deg,
+        "shear_stiffness_N_per_mm": laws.shear_stiffness * 1e-3,
+    }
+
+
 # ----------------------------------------------------------------------------------------------
 # Meshes
 # ----------------------------------------------------------------------------------------------
@@ -430,9 +451,14 @@ _TOPO_CACHE: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
 def _ring_frames(twists: np.ndarray, n_rings: int) -> tuple[np.ndarray, np.ndarray]:
     """Rotations (N, K, 3, 3) and origins (N, K, 3) of exp(u xi) at K = n_rings values of u."""
     u = np.linspace(0.0, 1.0, n_rings)
-    om = u[None, :, None] * twists[:, None, :3]
-    R = so3_exp(om)
-    Jl = so3_left_jacobian(om)
+    if np.all(twists[:, :3] == twists[:1, :3]):  # the joint's bellows share omega: one set of rings
+        om = u[:, None] * twists[0, :3]
+        R = np.broadcast_to(so3_exp(om), (len(twists), n_rings, 3, 3))
+        Jl = so3_left_jacobian(om)[None]
+    else:
+        om = u[None, :, None] * twists[:, None, :3]
+        R = so3_exp(om)
+        Jl = so3_left_jacobian(om)
     t = (Jl @ (u[None, :, None] * twists[:, None, 3:])[..., None])[..., 0]
     return R, t
 
@@ -443,8 +469,9 @@ def _assemble(R: np.ndarray, t: np.ndarray, base: np.ndarray, r: np.ndarray, n_a
     circ = np.stack([np.cos(ang), np.sin(ang)], axis=1)  # (A, 2)
     Rw = base[:, None, :3, :3] @ R  # (N, K, 3, 3)
     tw = (base[:, None, :3, :3] @ t[..., None])[..., 0] + base[:, None, :3, 3]
-    local = r[:, None, None] * circ[None]  # (K, A, 2)
-    ring = local @ Rw[..., :2].transpose(0, 1, 3, 2) + tw[:, :, None, :]  # (N, K, A, 3)
+    rc = (r[:, None] * circ[None, :, 0])[None, :, :, None]  # (1, K, A, 1)
+    rs = (r[:, None] * circ[None, :, 1])[None, :, :, None]
+    ring = rc * Rw[:, :, None, :, 0] + rs * Rw[:, :, None, :, 1] + tw[:, :, None, :]  # (N, K, A, 3)
     N, K = ring.shape[:2]
     return np.concatenate([ring.reshape(N, K * n_around, 3), tw[:, :1], tw[:, -1:]], axis=1)
 
@@ -482,10 +509,98 @@ def _meshes(twists: np.ndarray, bases: np.ndarray, inner_radius: float, outer_ra
     n_rings = convolutions * rings_per_convolution + 1
     u = np.linspace(0.0, 1.0, n_rings)
     r = bellows_profile(u, inner_radius, outer_radius, convolutions)
-    R, t = _ring_frames(twists, n_rings)
-    V = _assemble(R, t, bases, r, n_around)
+    fast = _fast_vertices()
+    if fast is not None:
+        ang = 2 * np.pi * np.arange(n_around) / n_around
+        V = np.empty((len(twists), n_rings * n_around + 2, 3))
+        fast(np.ascontiguousarray(twists, dtype=np.float64), np.ascontiguousarray(bases, dtype=np.float64),
+             u, r, np.cos(ang), np.sin(ang), V)
+    else:
+        R, t = _ring_frames(twists, n_rings)
+        V = _assemble(R, t, bases, r, n_around)
     F, part = _topology(n_rings, n_around)
     return [ChamberMesh(V[i], F, part) for i in range(len(twists))]
+
+
+def _k_vertices(twists, bases, u, r, ca, sa, out):
+    """Scalar-code twin of ``_ring_frames`` + ``_assemble`` (compiled by numba when available)."""
+    N = twists.shape[0]
+    K = r.shape[0]
+    A = ca.shape[0]
+    W = np.zeros((3, 3))
+    Rw = np.empty((3, 3))
+    tw = np.empty(3)
+    for n in range(N):
+        for k in range(K):
+            w0 = u[k] * twists[n, 0]
+            w1 = u[k] * twists[n, 1]
+            w2 = u[k] * twists[n, 2]
+            t2 = w0 * w0 + w1 * w1 + w2 * w2
+            if t2 < 0.01:
+                a = 1 - t2 / 6 * (1 - t2 / 20 * (1 - t2 / 42 * (1 - t2 / 72)))
+                b = 0.5 - t2 / 24 * (1 - t2 / 30 * (1 - t2 / 56 * (1 - t2 / 90)))
+                c = 1 / 6 - t2 / 120 * (1 - t2 / 42 * (1 - t2 / 72 * (1 - t2 / 110)))
+            else:
+                th = np.sqrt(t2)
+                a = np.sin(th) / th
+                b = (1 - np.cos(th)) / t2
+                c = (th - np.sin(th)) / (t2 * th)
+            W[0, 1] = -w2
+            W[0, 2] = w1
+            W[1, 0] = w2
+            W[1, 2] = -w0
+            W[2, 0] = -w1
+            W[2, 1] = w0
+            v0 = u[k] * twists[n, 3]
+            v1 = u[k] * twists[n, 4]
+            v2 = u[k] * twists[n, 5]
+            R = np.empty((3, 3))
+            t = np.empty(3)
+            for i in range(3):
+                for j in range(3):
+                    ww = W[i, 0] * W[0, j] + W[i, 1] * W[1, j] + W[i, 2] * W[2, j]
+                    e = 1.0 if i == j else 0.0
+                    R[i, j] = e + a * W[i, j] + b * ww
+                    Jij = e + b * W[i, j] + c * ww
+                    if j == 0:
+                        t[i] = Jij * v0
+                    elif j == 1:
+                        t[i] += Jij * v1
+                    else:
+                        t[i] += Jij * v2
+            for i in range(3):
+                for j in range(3):
+                    Rw[i, j] = bases[n, i, 0] * R[0, j] + bases[n, i, 1] * R[1, j] + bases[n, i, 2] * R[2, j]
+                tw[i] = bases[n, i, 0] * t[0] + bases[n, i, 1] * t[1] + bases[n, i, 2] * t[2] + bases[n, i, 3]
+            for j in range(A):
+                x = r[k] * ca[j]
+                y = r[k] * sa[j]
+                for i in range(3):
+                    out[n, k * A + j, i] = Rw[i, 0] * x + Rw[i, 1] * y + tw[i]
+            if k == 0:
+                for i in range(3):
+                    out[n, K * A, i] = tw[i]
+            if k == K - 1:
+                for i in range(3):
+                    out[n, K * A + 1, i] = tw[i]
+
+
+_FAST_VERTS: dict[str, object] = {}
+
+
+def _fast_vertices():
+    """numba-compiled ``_k_vertices`` (compiled on first use), or None without numba / when disabled."""
+    if "f" in _FAST_VERTS:
+        return _FAST_VERTS["f"]
+    if os.environ.get("SOFTSENSE_NO_NUMBA"):
+        return None
+    try:
+        import numba
+    except ImportError:
+        _FAST_VERTS["f"] = None
+        return None
+    _FAST_VERTS["f"] = numba.njit(cache=True)(_k_vertices)
+    return _FAST_VERTS["f"]
 
 
 def mesh_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
@@ -498,9 +613,12 @@ def bellows_end_frames(model: "JointModel", state: "JointState") -> np.ndarray:
     """Bottom and top attachment frames of each bellows.
 
     Returns (3, 2, 4, 4) float64 homogeneous transforms, metres, robot frame:
-    ``[i, 0]`` bellows i's bottom attachment frame (on the bottom frame, z along the bellows axis
-    at rest), ``[i, 1]`` its top attachment frame (moves with the top frame). Bellows i sits at the
-    angle of marker B_i / T_i.
+    ``[i, 0]`` bellows i's bottom attachment frame (origin at the centre of the bottom cap, axes
+    parallel to the robot frame), ``[i, 1]`` its top attachment frame (centre of the top cap, axes
+    parallel to the top frame's). z points along the bellows from bottom to top in both, so
+    sensors on the bottom cap look along +z of ``[i, 0]`` and LEDs on the top cap along -z of
+    ``[i, 1]``; x, y are the robot's (bottom) and top frame's x, y. Bellows i sits at the angle of
+    marker B_i / T_i.
     """
     out = np.zeros((3, 2, 4, 4))
     out[:, :, 3, 3] = 1.0

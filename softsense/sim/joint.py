@@ -23,6 +23,11 @@ tension is the Lagrange multiplier. Newton on the 6 DOF (analytic gradient, Hess
 differences of the analytic gradient evaluated in one batched call), active-set for the cable,
 warm-started from the previous state, retried with input substeps when it does not converge.
 
+Speed: when numba is installed, the same gradient, finite-difference Hessian and Newton loop run
+as compiled scalar code (``_k_*``, compiled on first use and cached on disk); without it (or with
+the environment variable ``SOFTSENSE_NO_NUMBA=1``) the vectorised numpy path runs (about 10x
+slower). Tests check that both agree.
+
 Gravity is ``model.gravity`` in the robot frame (default (0, 0, -9.81) m/s^2: the robot stands
 upright; :mod:`softsense.sim.mocap` places it in the lab by a yaw + translation).
 """
@@ -30,6 +35,7 @@ upright; :mod:`softsense.sim.mocap` places it in the lab by a yaw + translation)
 from __future__ import annotations
 
 import logging
+import os
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
@@ -37,7 +43,7 @@ import numpy as np
 
 from softsense.assets import load_robot_toml, marker_layout
 from softsense.errors import ConfigError
-from softsense.sim.bellows import BellowsLaws, _coeffs, hat, so3_exp, so3_left_jacobian, so3_left_jacobian_inv
+from softsense.sim.bellows import BellowsLaws, _coeffs, hat, so3_exp
 
 __all__ = [
     "JointModel",
@@ -54,6 +60,8 @@ __all__ = [
     "bellows_twists",
     "bellows_lengths",
     "joint_marker_positions",
+    "JointRun",
+    "run_joint_sequence",
 ]
 
 log = logging.getLogger(__name__)
@@ -167,6 +175,7 @@ class JointModel:
     Attributes
     ----------
     laws : per-bellows stiffness laws (identical bellows)
+    circle_radius : m, radius of the bellows circle (also the length scale of torque residuals)
     bottom_attach : (3, 3) float64, m, robot frame: bellows i's bottom attachment centre (row i)
     top_attach : (3, 3) float64, m, top-frame coordinates: bellows i's top attachment centre
     solid_length : m, bellows length where the folds touch (compression stop)
@@ -383,21 +392,34 @@ def _jsonable(d: Any) -> Any:
 
 def _check_inputs(model: JointModel, inputs: JointInputs) -> tuple[np.ndarray, float, np.ndarray, np.ndarray]:
     pr = np.asarray(inputs.pressures, dtype=np.float64)
-    if pr.shape != (3,) or not np.all(np.isfinite(pr)):
-        raise ConfigError(f"pressures must be 3 finite values in Pa, got {inputs.pressures!r}")
-    if np.any(pr > model.burst_pressure):
-        raise ConfigError(f"pressure {pr.max() / 1e3:.1f} kPa above the burst limit "
-                          f"{model.burst_pressure / 1e3:.1f} kPa")
-    if np.any(pr < -101325.0):
-        raise ConfigError("gauge pressure below -1 atm")
-    m = float(inputs.payload_kg)
-    if not (np.isfinite(m) and 0 <= m <= model.payload_max + 1e-12):
-        raise ConfigError(f"payload {m} kg outside 0 .. {model.payload_max} kg")
     f = np.asarray(inputs.force, dtype=np.float64)
     x = np.asarray(inputs.force_point, dtype=np.float64)
-    if f.shape != (3,) or x.shape != (3,) or not (np.all(np.isfinite(f)) and np.all(np.isfinite(x))):
-        raise ConfigError("force and force_point must be 3 finite values each")
+    m = float(inputs.payload_kg)
+    if pr.shape != (3,) or f.shape != (3,) or x.shape != (3,):
+        raise ConfigError(f"pressures, force and force_point must have shape (3,), got {pr.shape}, {f.shape}, "
+                          f"{x.shape}")
+    tot = float(pr.sum() + f.sum() + x.sum()) + m
+    if not np.isfinite(tot):
+        raise ConfigError("inputs (pressures, payload, force, force_point) must be finite")
+    if pr.max() > model.burst_pressure:
+        raise ConfigError(f"pressure {pr.max() / 1e3:.1f} kPa above the burst limit "
+                          f"{model.burst_pressure / 1e3:.1f} kPa")
+    if pr.min() < -101325.0:
+        raise ConfigError("gauge pressure below -1 atm")
+    if not 0 <= m <= model.payload_max + 1e-12:
+        raise ConfigError(f"payload {m} kg outside 0 .. {model.payload_max} kg")
     return pr, m, f, x
+
+
+def _rotvec_matrix(w: np.ndarray) -> np.ndarray:
+    """exp(w) for one rotation vector (3,) -> (3, 3) (scalar code, fast for a single vector)."""
+    w0, w1, w2 = float(w[0]), float(w[1]), float(w[2])
+    a, b, _, _, _ = _k_coeffs_py(w0 * w0 + w1 * w1 + w2 * w2)
+    return np.array([
+        [1 - b * (w1 * w1 + w2 * w2), -a * w2 + b * w0 * w1, a * w1 + b * w0 * w2],
+        [a * w2 + b * w0 * w1, 1 - b * (w0 * w0 + w2 * w2), -a * w0 + b * w1 * w2],
+        [-a * w1 + b * w0 * w2, a * w0 + b * w1 * w2, 1 - b * (w0 * w0 + w1 * w1)],
+    ])
 
 
 def _load_terms(model: JointModel, m_pay: float, f: np.ndarray, x: np.ndarray) -> tuple[float, np.ndarray]:
@@ -632,11 +654,357 @@ def _newton(model: JointModel, q0: np.ndarray, active: bool, args) -> _Solve:
     return _Solve(q, 0.0, active, False, model.max_iterations, res)
 
 
+# ----------------------------------------------------------------------------------------------
+# Compiled path (numba, optional): the same gradient and Newton iteration in scalar code
+# ----------------------------------------------------------------------------------------------
+# Packed parameter vector P (float64):
+#   0:9 top_attach, 9:18 bottom_attach (row-major), 18 L0, 19 k_a, 20 k_ap, 21 c3, 22 A_eff, 23 a1,
+#   24 solid length, 25 stop stiffness, 26 k_s, 27 k_b, 28 k_bp, 29 k_t, 30:33 pressures,
+#   33:36 m g, 36:39 force, 39:42 COM (top frame), 42:45 force point (top frame), 45 cable length,
+#   46 tolerance, 47 max iterations, 48 max step rotation, 49 max step translation, 50 circle radius.
+
+def _pack(model: JointModel, args) -> np.ndarray:
+    pr, m_pay, f, x = args
+    L = model.laws
+    mt, c = _load_terms(model, m_pay, f, x)
+    return np.concatenate([
+        model.top_attach.ravel(), model.bottom_attach.ravel(),
+        [L.free_length, L.axial_stiffness, L.axial_pressure_stiffening, L.axial_cubic, L.area_eff, L.area_slope,
+         model.solid_length, model.stop_stiffness, L.shear_stiffness, L.bending_stiffness,
+         L.bending_pressure_stiffening, L.torsion_stiffness],
+        pr, mt * model.gravity, f, c, x,
+        [model.cable_length, model.tolerance, float(model.max_iterations), model.max_step_rotation,
+         model.max_step_translation, model.circle_radius],
+    ]).astype(np.float64)
+
+
+def _k_coeffs(t2):
+    if t2 < 0.01:
+        a = 1 - t2 / 6 * (1 - t2 / 20 * (1 - t2 / 42 * (1 - t2 / 72)))
+        b = 0.5 - t2 / 24 * (1 - t2 / 30 * (1 - t2 / 56 * (1 - t2 / 90)))
+        c = 1 / 6 - t2 / 120 * (1 - t2 / 42 * (1 - t2 / 72 * (1 - t2 / 110)))
+        be = 1 / 12 + t2 * (1 / 720 + t2 * (1 / 30240 + t2 * (1 / 1209600 + t2 / 47900160)))
+        ga = 2 / 720 + t2 * (4 / 30240 + t2 * (6 / 1209600 + t2 * 8 / 47900160))
+        return a, b, c, be, ga
+    t = np.sqrt(t2)
+    s = np.sin(t)
+    co = np.cos(t)
+    sh = np.sin(0.5 * t)
+    cot = (1 + co) / s
+    a = s / t
+    b = (1 - co) / t2
+    c = (t - s) / (t2 * t)
+    be = 1 / t2 - cot / (2 * t)
+    ga = (-2 / (t2 * t) + cot / (2 * t2) + 1 / (4 * t * sh * sh)) / t
+    return a, b, c, be, ga
+
+
+_k_coeffs_py = _k_coeffs
+
+
+def _k_grad(q, P, g):
+    """Gradient dE/dq into g (6,), scalar code (compiled by numba when available)."""
+    f0, f1, f2 = q[0], q[1], q[2]
+    t2 = f0 * f0 + f1 * f1 + f2 * f2
+    a, b, cc, be, ga = _k_coeffs(t2)
+    W = np.zeros((3, 3))
+    W[0, 1] = -f2
+    W[0, 2] = f1
+    W[1, 0] = f2
+    W[1, 2] = -f0
+    W[2, 0] = -f1
+    W[2, 1] = f0
+    WW = np.zeros((3, 3))
+    for i in range(3):
+        for j in range(3):
+            s = 0.0
+            for k in range(3):
+                s += W[i, k] * W[k, j]
+            WW[i, j] = s
+    R = np.empty((3, 3))
+    Jl = np.empty((3, 3))
+    Ji = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            e = 1.0 if i == j else 0.0
+            R[i, j] = e + a * W[i, j] + b * WW[i, j]
+            Jl[i, j] = e + b * W[i, j] + cc * WW[i, j]
+            Ji[i, j] = e - 0.5 * W[i, j] + be * WW[i, j]
+    L0 = P[18]
+    ka = P[19]
+    kap = P[20]
+    c3 = P[21]
+    Ae = P[22]
+    a1 = P[23]
+    es = (P[24] - L0) / L0
+    kst = P[25]
+    ks = P[26]
+    gp0 = 0.0
+    gp1 = 0.0
+    gp2 = 0.0
+    p1x = 0.0
+    p1y = 0.0
+    p1z = 0.0
+    s2x = 0.0
+    s2y = 0.0
+    s2z = 0.0
+    Ra = np.empty(3)
+    d = np.empty(3)
+    v = np.empty(3)
+    gv = np.empty(3)
+    u = np.empty(3)
+    w = np.empty(3)
+    for k in range(3):
+        for i in range(3):
+            Ra[i] = R[i, 0] * P[3 * k] + R[i, 1] * P[3 * k + 1] + R[i, 2] * P[3 * k + 2]
+            d[i] = Ra[i] + q[3 + i] - P[9 + 3 * k + i]
+        for i in range(3):
+            v[i] = Ji[i, 0] * d[0] + Ji[i, 1] * d[1] + Ji[i, 2] * d[2]
+            w[i] = WW[i, 0] * d[0] + WW[i, 1] * d[1] + WW[i, 2] * d[2]
+        pk = P[30 + k]
+        e = (v[2] - L0) / L0
+        kk = ka + kap * pk
+        dU = kk * L0 * e * (1 + c3 * e * e) - pk * Ae * (1 + a1 * e)
+        pen = es - e
+        if pen > 0:
+            dU -= kst * L0 * pen
+        gv[0] = ks * v[0]
+        gv[1] = ks * v[1]
+        gv[2] = dU
+        for i in range(3):
+            u[i] = Ji[0, i] * gv[0] + Ji[1, i] * gv[1] + Ji[2, i] * gv[2]
+        gp0 += u[0]
+        gp1 += u[1]
+        gp2 += u[2]
+        phid = f0 * d[0] + f1 * d[1] + f2 * d[2]
+        phig = f0 * gv[0] + f1 * gv[1] + f2 * gv[2]
+        dg = d[0] * gv[0] + d[1] * gv[1] + d[2] * gv[2]
+        wg = w[0] * gv[0] + w[1] * gv[1] + w[2] * gv[2]
+        p1x += 0.5 * (gv[1] * d[2] - gv[2] * d[1]) + be * (phid * gv[0] + phig * d[0] - 2 * dg * f0) + ga * wg * f0
+        p1y += 0.5 * (gv[2] * d[0] - gv[0] * d[2]) + be * (phid * gv[1] + phig * d[1] - 2 * dg * f1) + ga * wg * f1
+        p1z += 0.5 * (gv[0] * d[1] - gv[1] * d[0]) + be * (phid * gv[2] + phig * d[2] - 2 * dg * f2) + ga * wg * f2
+        s2x += Ra[1] * u[2] - Ra[2] * u[1]
+        s2y += Ra[2] * u[0] - Ra[0] * u[2]
+        s2z += Ra[0] * u[1] - Ra[1] * u[0]
+    # gravity and push torques: (R c) x m g + (R x) x F
+    for i in range(3):
+        Ra[i] = R[i, 0] * P[39] + R[i, 1] * P[40] + R[i, 2] * P[41]  # R c
+        d[i] = R[i, 0] * P[42] + R[i, 1] * P[43] + R[i, 2] * P[44]  # R x
+    mg0, mg1, mg2 = P[33], P[34], P[35]
+    F0, F1, F2 = P[36], P[37], P[38]
+    s2x -= Ra[1] * mg2 - Ra[2] * mg1 + d[1] * F2 - d[2] * F1
+    s2y -= Ra[2] * mg0 - Ra[0] * mg2 + d[2] * F0 - d[0] * F2
+    s2z -= Ra[0] * mg1 - Ra[1] * mg0 + d[0] * F1 - d[1] * F0
+    kb = 3 * P[27] + P[28] * (P[30] + P[31] + P[32])
+    kt = 3 * P[29]
+    g[0] = p1x + Jl[0, 0] * s2x + Jl[1, 0] * s2y + Jl[2, 0] * s2z + kb * f0
+    g[1] = p1y + Jl[0, 1] * s2x + Jl[1, 1] * s2y + Jl[2, 1] * s2z + kb * f1
+    g[2] = p1z + Jl[0, 2] * s2x + Jl[1, 2] * s2y + Jl[2, 2] * s2z + kt * f2
+    g[3] = gp0 - mg0 - F0
+    g[4] = gp1 - mg1 - F1
+    g[5] = gp2 - mg2 - F2
+
+
+def _k_grad_hess(q, P, g, H):
+    _k_grad(q, P, g)
+    gp = np.empty(6)
+    gm = np.empty(6)
+    qq = q.copy()
+    for j in range(6):
+        h = 1e-6 if j < 3 else 1e-7
+        qq[j] = q[j] + h
+        _k_grad(qq, P, gp)
+        qq[j] = q[j] - h
+        _k_grad(qq, P, gm)
+        qq[j] = q[j]
+        for i in range(6):
+            H[j, i] = (gp[i] - gm[i]) / (2 * h)
+    for i in range(6):
+        for j in range(i + 1, 6):
+            s = 0.5 * (H[i, j] + H[j, i])
+            H[i, j] = s
+            H[j, i] = s
+
+
+def _k_norm(r, lref):
+    return np.sqrt((r[0] * r[0] + r[1] * r[1] + r[2] * r[2]) / (lref * lref) + r[3] * r[3] + r[4] * r[4] + r[5] * r[5])
+
+
+def _k_newton(q0, active, P):
+    """Newton + cable active set (same algorithm as ``_newton``). Returns q, lam, active, converged, it, res."""
+    q = q0.copy()
+    Lc = P[45]
+    tol = P[46]
+    max_it = int(P[47])
+    max_rot = P[48]
+    max_tr = P[49]
+    lref = P[50]
+    k_ref = 3 * P[19]
+    g = np.empty(6)
+    H = np.empty((6, 6))
+    r = np.empty(6)
+    q_prev = q.copy()
+    have_prev = False
+    dq_prev = np.zeros(6)
+    res_prev = np.inf
+    res = np.inf
+    switches = 0
+    backtracks = 0
+    lam = 0.0
+    n = np.zeros(3)
+    for it in range(1, max_it + 1):
+        _k_grad_hess(q, P, g, H)
+        ok = True
+        for i in range(6):
+            if not np.isfinite(g[i]):
+                ok = False
+        if not ok:
+            return q, 0.0, active, False, it, np.inf
+        dist = np.sqrt(q[3] * q[3] + q[4] * q[4] + q[5] * q[5])
+        for i in range(6):
+            r[i] = g[i]
+        if active:
+            for i in range(3):
+                n[i] = q[3 + i] / dist
+            lam = -(n[0] * g[3] + n[1] * g[4] + n[2] * g[5])
+            for i in range(3):
+                r[3 + i] += lam * n[i]
+            res = np.hypot(_k_norm(r, lref), k_ref * (dist - Lc))
+        else:
+            lam = 0.0
+            res = _k_norm(r, lref)
+        if have_prev and res > tol and res > res_prev * (1 - 1e-4) and backtracks < 12:
+            for i in range(6):
+                dq_prev[i] *= 0.5
+                q[i] = q_prev[i] + dq_prev[i]
+            backtracks += 1
+            continue
+        if res < tol:
+            if active and lam < 0 and switches < 6:
+                active = False
+                have_prev = False
+                switches += 1
+                continue
+            if (not active) and dist > Lc + 1e-12 and switches < 6:
+                active = True
+                have_prev = False
+                switches += 1
+                continue
+            if active:
+                for i in range(3):
+                    q[3 + i] *= Lc / dist
+            return q, max(lam, 0.0), active, True, it, res
+        backtracks = 0
+        dq = np.empty(6)
+        if active:
+            K = np.zeros((7, 7))
+            for i in range(6):
+                for j in range(6):
+                    K[i, j] = H[i, j]
+            for i in range(3):
+                for j in range(3):
+                    K[3 + i, 3 + j] += ((1.0 if i == j else 0.0) - n[i] * n[j]) * (lam / dist)
+                K[3 + i, 6] = n[i]
+                K[6, 3 + i] = n[i]
+            rhs = np.empty(7)
+            for i in range(6):
+                rhs[i] = -r[i]
+            rhs[6] = Lc - dist
+            sol = np.linalg.solve(K, rhs)
+            for i in range(6):
+                dq[i] = sol[i]
+        else:
+            posdef = True
+            # Cholesky by hand (numba's cholesky raises on failure, which we cannot catch cheaply)
+            Lh = np.zeros((6, 6))
+            for i in range(6):
+                for j in range(i + 1):
+                    s = H[i, j]
+                    for k in range(j):
+                        s -= Lh[i, k] * Lh[j, k]
+                    if i == j:
+                        if s <= 0:
+                            posdef = False
+                            break
+                        Lh[i, i] = np.sqrt(s)
+                    else:
+                        Lh[i, j] = s / Lh[j, j]
+                if not posdef:
+                    break
+            if posdef:
+                y = np.empty(6)
+                for i in range(6):
+                    s = -g[i]
+                    for k in range(i):
+                        s -= Lh[i, k] * y[k]
+                    y[i] = s / Lh[i, i]
+                for i in range(5, -1, -1):
+                    s = y[i]
+                    for k in range(i + 1, 6):
+                        s -= Lh[k, i] * dq[k]
+                    dq[i] = s / Lh[i, i]
+            else:
+                ev = np.linalg.eigvalsh(H)
+                shift = abs(ev.min()) + 1e-3 * np.abs(ev).max()
+                Hs = H.copy()
+                for i in range(6):
+                    Hs[i, i] += shift
+                sol6 = np.linalg.solve(Hs, -g)
+                for i in range(6):
+                    dq[i] = sol6[i]
+        sr = np.sqrt(dq[0] * dq[0] + dq[1] * dq[1] + dq[2] * dq[2]) / max_rot
+        st = np.sqrt(dq[3] * dq[3] + dq[4] * dq[4] + dq[5] * dq[5]) / max_tr
+        sc = max(sr, st, 1.0)
+        for i in range(6):
+            dq[i] /= sc
+            q_prev[i] = q[i]
+            dq_prev[i] = dq[i]
+            q[i] = q[i] + dq[i]
+        have_prev = True
+        res_prev = res
+        if (not active) and np.sqrt(q[3] * q[3] + q[4] * q[4] + q[5] * q[5]) > Lc and switches < 6:
+            active = True
+            have_prev = False
+            switches += 1
+    return q, 0.0, active, False, max_it, res
+
+
+_FAST: dict[str, Any] = {}
+
+
+def _fast_kernels() -> dict[str, Any] | None:
+    """The numba-compiled kernels, compiled on first use (None without numba or when disabled)."""
+    if "newton" in _FAST:
+        return _FAST
+    if os.environ.get("SOFTSENSE_NO_NUMBA") or _FAST.get("unavailable"):
+        return None
+    try:
+        import numba
+    except ImportError:
+        _FAST["unavailable"] = True
+        log.info("numba not installed: the joint solver uses the (slower) numpy path")
+        return None
+    # Numba resolves a jitted function's callees through the module globals at compile time, so
+    # the scalar kernels are rebound to their compiled versions here (their Python originals are
+    # kept in _FAST["python"] for reference; the numpy path is the tested reference).
+    jit = numba.njit(cache=True)
+    g = globals()
+    _FAST["python"] = {name: g[name] for name in _KERNELS}
+    for name in _KERNELS:
+        g[name] = jit(g[name])
+    _FAST.update(grad=g["_k_grad"], grad_hess=g["_k_grad_hess"], newton=g["_k_newton"])
+    return _FAST
+
+
+_KERNELS = ("_k_coeffs", "_k_norm", "_k_grad", "_k_grad_hess", "_k_newton")
+
+
 def joint_state_from_q(model: JointModel, q: np.ndarray, inputs: JointInputs, cable_tension: float = 0.0,
                        cable_taut: bool = False) -> JointState:
     """A :class:`JointState` from q = (rotvec rad, p m), (6,) float64 (no equilibrium solve)."""
     q = np.asarray(q, dtype=np.float64)
-    return JointState(q[:3].copy(), so3_exp(q[:3]), q[3:].copy(), float(cable_tension), bool(cable_taut), inputs)
+    return JointState(q[:3].copy(), _rotvec_matrix(q[:3]), q[3:].copy(), float(cable_tension), bool(cable_taut),
+                      inputs)
 
 
 def _normalise_inputs(inputs: JointInputs) -> JointInputs:
@@ -647,7 +1015,7 @@ def _normalise_inputs(inputs: JointInputs) -> JointInputs:
 
 def solve_equilibrium(model: JointModel, inputs: JointInputs, q0: np.ndarray | None = None,
                       cable_taut: bool | None = None) -> StepResult:
-    """Equilibrium from an initial guess (default: the unloaded straight pose), with substeps from zero load.
+    """Equilibrium from an initial guess (default: the unloaded straight pose at zero load), like :func:`step`.
 
     q0 : (6,) float64 initial guess (rotvec rad, p m) or None.
     """
@@ -671,6 +1039,7 @@ def step(model: JointModel, state: JointState, inputs: JointInputs) -> StepResul
     pr, m, f, x = _check_inputs(model, inputs)
     inputs = _normalise_inputs(inputs)
     prev = _normalise_inputs(state.inputs)
+    fast = _fast_kernels()
     total_it = 0
     n_sub = 1
     last_res = np.inf
@@ -681,9 +1050,16 @@ def step(model: JointModel, state: JointState, inputs: JointInputs) -> StepResul
         lam = state.cable_tension
         for k in range(1, n_sub + 1):
             t = k / n_sub
-            args = (prev.pressures + t * (pr - prev.pressures), prev.payload_kg + t * (m - prev.payload_kg),
-                    prev.force + t * (f - prev.force), x)
-            sol = _newton(model, q, active, args)
+            if k == n_sub:
+                args = (pr, m, f, x)
+            else:
+                args = (prev.pressures + t * (pr - prev.pressures), prev.payload_kg + t * (m - prev.payload_kg),
+                        prev.force + t * (f - prev.force), x)
+            if fast is not None:
+                out = fast["newton"](np.ascontiguousarray(q, dtype=np.float64), bool(active), _pack(model, args))
+                sol = _Solve(out[0], float(out[1]), bool(out[2]), bool(out[3]), int(out[4]), float(out[5]))
+            else:
+                sol = _newton(model, q, active, args)
             total_it += sol.iterations
             last_res = sol.residual
             if not sol.converged:
@@ -737,3 +1113,65 @@ def joint_marker_positions(model: JointModel, state: JointState) -> np.ndarray:
     """
     top = model.top_markers @ state.R.T + state.p
     return np.concatenate([model.bottom_markers, top])
+
+
+class JointRun(NamedTuple):
+    """A quasi-static trajectory (one equilibrium per input frame), from :func:`run_joint_sequence`.
+
+    rotvec : (T, 3) float64, rad, top-frame rotation vector (robot frame)
+    position : (T, 3) float64, m, robot frame, top-frame origin
+    markers : (T, 6, 3) float64, m, robot frame, B1 B2 B3 T1 T2 T3 (NaN rows where not converged)
+    cable_tension : (T,) float64, N
+    converged : (T,) bool; a False frame holds the last converged pose and must not be used as data
+    iterations : (T,) int64, Newton iterations per frame
+    states : list of T :class:`JointState` (e.g. for :func:`softsense.sim.bellows.joint_chamber_meshes`)
+    """
+
+    rotvec: np.ndarray
+    position: np.ndarray
+    markers: np.ndarray
+    cable_tension: np.ndarray
+    converged: np.ndarray
+    iterations: np.ndarray
+    states: list
+
+
+def run_joint_sequence(model: JointModel, pressures: np.ndarray, payload_kg: np.ndarray,
+                       force: np.ndarray | None = None, force_point: np.ndarray | None = None,
+                       state: JointState | None = None) -> JointRun:
+    """Solve one equilibrium per frame, each warm-started from the previous one.
+
+    pressures : (T, 3) float64, Pa; payload_kg : (T,) float64, kg; force : (T, 3) float64, N,
+    robot frame, or None (no push); force_point : (3,) float64, m, top-frame coordinates, or None;
+    state : starting state (default :func:`joint_rest_state`).
+    Inputs out of range raise :class:`ConfigError` (checked for all frames before any solve).
+    """
+    P = np.asarray(pressures, dtype=np.float64)
+    T = len(P)
+    M = np.broadcast_to(np.asarray(payload_kg, dtype=np.float64), (T,))
+    F = np.zeros((T, 3)) if force is None else np.asarray(force, dtype=np.float64)
+    X = np.zeros(3) if force_point is None else np.asarray(force_point, dtype=np.float64)
+    if P.shape != (T, 3) or F.shape != (T, 3) or X.shape != (3,):
+        raise ConfigError(f"need pressures (T, 3), force (T, 3), force_point (3,); got {P.shape}, {F.shape}, {X.shape}")
+    if not (np.all(np.isfinite(P)) and np.all(np.isfinite(M)) and np.all(np.isfinite(F))):
+        raise ConfigError("non-finite inputs")
+    if T and P.max() > model.burst_pressure:
+        raise ConfigError(f"pressure {P.max() / 1e3:.1f} kPa above the burst limit {model.burst_pressure / 1e3:.1f} kPa")
+    if T and (M.min() < 0 or M.max() > model.payload_max + 1e-12):
+        raise ConfigError(f"payload outside 0 .. {model.payload_max} kg")
+    st = joint_rest_state(model) if state is None else state
+    rot = np.empty((T, 3))
+    pos = np.empty((T, 3))
+    mk = np.empty((T, 6, 3))
+    ten = np.empty(T)
+    ok = np.zeros(T, dtype=bool)
+    its = np.zeros(T, dtype=np.int64)
+    states = []
+    for k in range(T):
+        res = step(model, st, JointInputs(P[k], float(M[k]), F[k], X))
+        st = res.state
+        rot[k], pos[k], ten[k] = st.rotvec, st.p, st.cable_tension
+        ok[k], its[k] = res.converged, res.iterations
+        mk[k] = joint_marker_positions(model, st) if res.converged else np.nan
+        states.append(st)
+    return JointRun(rot, pos, mk, ten, ok, its, states)

@@ -33,6 +33,7 @@ from softsense.sim.shell import (
     ShellModel,
     ShellState,
     ShellStepResult,
+    SolverCache,
     SolverOptions,
     Yeoh,
     cavity_volumes,
@@ -140,7 +141,8 @@ _SCHEMA: dict[str, dict[str, tuple]] = {
     "geometry": {"module_size_mm": ("pos",), "floor_depth_mm": ("pos",),
                  "wall_support": ("choice", ("roller", "clamped"))},
     "sheet": {"lid_thickness_mm": ("nonneg",), "cover_thickness_mm": ("nonneg",),
-              "density_kg_m3": ("pos",), "bending_scale": ("nonneg",), "shore_a": ("nonneg",)},
+              "density_kg_m3": ("pos",), "bending_scale": ("nonneg",), "shore_a": ("nonneg",),
+              "prestretch": ("pos",)},
     "material": {"model": ("choice", ("yeoh", "neo-hookean")), "c10_kpa": ("pos",),
                  "c20_kpa": ("nonneg",), "c30_kpa": ("nonneg",)},
     "environment": {"gravity_m_s2": ("nonneg",)},
@@ -273,7 +275,13 @@ def load_membrane(robot: str | Path = "membrane", overrides: dict | None = None)
         bnd = he[~np.isin(key, rkey)]
         i, j = bnd[:, 0], bnd[:, 1]
         ip, jp = floor_id[i], floor_id[j]
-        walls = np.concatenate([np.stack([j, i, ip], 1), np.stack([j, ip, jp], 1)])
+        # split each wall quad (top i, j; floor i', j') along the diagonal from the top node
+        # nearer the sheet centre: a mirror-invariant choice, so mirrored modules get mirrored
+        # cavities (the quads are not planar once the roller-supported top nodes slide)
+        near_i = (np.linalg.norm(sv[i, :2], axis=1) < np.linalg.norm(sv[j, :2], axis=1))[:, None]
+        w1 = np.where(near_i, np.stack([j, i, jp], 1), np.stack([j, i, ip], 1))
+        w2 = np.where(near_i, np.stack([i, ip, jp], 1), np.stack([j, ip, jp], 1))
+        walls = np.concatenate([w1, w2])
         faces = np.concatenate([top, walls, floor])
         part = np.concatenate([np.zeros(len(top), np.int64), np.ones(len(walls) + len(floor), np.int64)])
         cav_faces.append(faces)
@@ -288,7 +296,7 @@ def load_membrane(robot: str | Path = "membrane", overrides: dict | None = None)
     gmag = cfg["environment"]["gravity_m_s2"]
     shell = make_shell_model(rest, sf, thickness=thick, material=material, density=sh["density_kg_m3"],
                              bending_scale=sh["bending_scale"], fixed=fx, cavities=cav_faces,
-                             gravity=(0.0, 0.0, -gmag))
+                             gravity=(0.0, 0.0, -gmag), prestretch=float(sh["prestretch"]))
     rest_vol = cavity_volumes(shell, rest)
     if np.any(rest_vol <= 0):
         raise ConfigError("internal: module cavity not outward oriented")
@@ -325,14 +333,18 @@ def _check(model: MembraneModel, inputs: MembraneInputs) -> ShellInputs:
     return ShellInputs(p, v)
 
 
-def step(model: MembraneModel, state: MembraneState, inputs: MembraneInputs) -> StepResult:
+def step(model: MembraneModel, state: MembraneState, inputs: MembraneInputs,
+         cache: SolverCache | None = None) -> StepResult:
     """Quasi-static equilibrium under ``inputs``, warm-started from ``state``.
+
+    ``cache`` : optional :class:`~softsense.sim.shell.SolverCache`, one per simulated sequence:
+    reuses the previous frame's factorisation (several times faster at a 100 Hz frame rate).
 
     Raises :class:`ConfigError` when a pressure is outside the configured limits, or when a
     prescribed volume needs a pressure outside them. Check ``converged`` before using the state.
     """
     si = _check(model, inputs)
-    res = shell_step(model.shell, state, si, model.options)
+    res = shell_step(model.shell, state, si, model.options, cache)
     if res.converged and si.volumes is not None:
         vc = np.isfinite(si.volumes)
         p = res.state.pressures[vc]

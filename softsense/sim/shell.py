@@ -9,8 +9,13 @@ Model
   ``W = C10 (I1-3) + C20 (I1-3)^2 + C30 (I1-3)^3`` (Neo-Hookean: C20 = C30 = 0, shear
   modulus ``mu = 2 C10``, small-strain Young's modulus ``E = 6 C10``).
 * Bending: discrete-shell hinge energy ``k_b w_e (theta_e - theta0_e)^2`` over interior edges,
-  ``w_e = 3 |e0|^2 / (A0_a + A0_b)``, with the plate modulus ``k_b = bending_scale D / 2``,
-  ``D = E t^3 / 9`` (``E t^3 / (12 (1 - nu^2))`` at ``nu = 1/2``), rest angles from the rest mesh.
+  ``w_e = 3 |e0|^2 / (A0_a + A0_b)``, rest angles from the rest mesh, with
+  ``k_b = bending_scale D / 6``, ``D = E t^3 / 9`` (``E t^3 / (12 (1 - nu^2))`` at ``nu = 1/2``).
+  The factor 1/6 makes cylindrical bending of a structured mesh match ``(D / 2) kappa^2`` per
+  area (the hinge sum is 3x that in the fine-mesh limit; irregular meshes ~3.3x); doubly curved
+  (spherical) bending then comes out about 2x softer than the plate's ``D (1 + nu) / R^2``: the
+  hinge model is not an isotropic plate. Bending is secondary for tension-dominated membranes;
+  ``bending_scale`` is the calibration knob.
 * Cavities: closed, outward-oriented face sets over the nodes (they may include faces of
   fixed nodes that are part of no element, e.g. a rigid floor). Pressure ``p`` does work
   ``p V``; a cavity is either pressure controlled or volume controlled (``V`` prescribed, the
@@ -34,6 +39,7 @@ Units: SI throughout (m, Pa, N, kg, s).
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from dataclasses import dataclass, field
 from typing import NamedTuple
@@ -52,6 +58,7 @@ __all__ = [
     "ShellInputs",
     "SolverOptions",
     "ShellStepResult",
+    "SolverCache",
     "EnergyTerms",
     "make_shell_model",
     "shell_rest_state",
@@ -160,14 +167,17 @@ class _Pattern(NamedTuple):
     """Sparse Hessian pattern over free DOFs: entry ``e`` of the concatenated element
     Hessians goes to CSR data slot ``slot[keep][e']``."""
 
-    keep: np.ndarray  # (E,) bool: both DOFs free
-    slot: np.ndarray  # (E_keep,) int64 -> CSR data index
+    slot: np.ndarray  # (E,) int64 -> CSR data index (nnz = dump slot for entries of fixed DOFs)
     indptr: np.ndarray
     indices: np.ndarray
     nnz: int
     n_free: int
     diag_slot: np.ndarray  # (n_free,) CSR slot of each diagonal entry
     free_index: np.ndarray  # (3N,) int64 index among free DOFs, -1 if fixed
+    cav_active: tuple  # per cavity: indices of faces with at least one free DOF
+    cav_dofs: tuple  # per cavity: (F_k * 9,) DOF index of each face-vertex component
+    tri_dofs: np.ndarray  # (T * 9,)
+    hinge_dofs: np.ndarray  # (H * 12,)
 
 
 class ShellState(NamedTuple):
@@ -210,13 +220,16 @@ class SolverOptions:
     max_iter : Newton iterations per (sub)step
     max_substeps : the load increment is split into 2, 4, ... up to this many substeps on failure
     dt : implicit-Euler time step, s (0 = quasi-static)
+    bending_hessian : ``"exact"`` or ``"gauss_newton"`` (cheaper; Newton then converges
+        slightly slower when hinges are far from their rest angles)
     """
 
-    rtol_force: float = 1e-7
+    rtol_force: float = 1e-6
     rtol_volume: float = 1e-9
     max_iter: int = 40
     max_substeps: int = 16
     dt: float = 0.0
+    bending_hessian: str = "exact"
 
     def __post_init__(self) -> None:
         if not (self.rtol_force > 0 and self.rtol_volume > 0):
@@ -225,6 +238,8 @@ class SolverOptions:
             raise ConfigError("max_iter and max_substeps must be >= 1")
         if self.dt < 0:
             raise ConfigError("dt must be >= 0")
+        if self.bending_hessian not in ("exact", "gauss_newton"):
+            raise ConfigError(f"bending_hessian must be 'exact' or 'gauss_newton', got {self.bending_hessian!r}")
 
 
 class ShellStepResult(NamedTuple):
@@ -286,12 +301,15 @@ def make_shell_model(
     fixed: np.ndarray | None = None,
     cavities: tuple[np.ndarray, ...] | list[np.ndarray] = (),
     gravity: tuple[float, float, float] | np.ndarray = (0.0, 0.0, 0.0),
+    prestretch: float = 1.0,
 ) -> ShellModel:
     """Validate the inputs and precompute everything the solver needs.
 
     rest : (N, 3) float64, metres; triangles : (T, 3) int; thickness : metres, scalar or (T,);
     fixed : (N, 3) bool (None = nothing fixed); cavities : closed outward face sets (F_k, 3) int;
-    gravity : (3,) m/s^2. Raises :class:`ConfigError` on bad values.
+    gravity : (3,) m/s^2; prestretch : isotropic in-plane stretch of ``rest`` relative to the
+    stress-free reference (1 = ``rest`` is stress free; 1.02 = the sheet was stretched 2 % when
+    mounted, which removes slack and wrinkling mechanisms). Raises :class:`ConfigError` on bad values.
     """
     rest = np.array(rest, dtype=np.float64)
     tris = np.array(triangles, dtype=np.int64)
@@ -319,14 +337,18 @@ def make_shell_model(
     used[tris.ravel()] = True
     if not np.all(fx[~used]):
         raise ConfigError("nodes that belong to no triangle must be fixed")
+    if not (np.isfinite(prestretch) and 0.5 <= prestretch <= 2.0):
+        raise ConfigError(f"prestretch must be in [0.5, 2], got {prestretch}")
     dm_inv, area0 = _rest_frames(rest, tris)
+    dm_inv = dm_inv * prestretch  # reference triangles smaller by 1 / prestretch
+    area0 = area0 / prestretch**2
     hg = interior_hinges(tris)
     h = hg.verts
     e0 = rest[h[:, 1]] - rest[h[:, 0]]
     w_e = 3.0 * np.einsum("hi,hi->h", e0, e0) / (area0[hg.faces[:, 0]] + area0[hg.faces[:, 1]])
     t_h = 0.5 * (t[hg.faces[:, 0]] + t[hg.faces[:, 1]])
     d_plate = material.youngs_modulus * t_h**3 / 9.0
-    hinge_k = bending_scale * 0.5 * d_plate * w_e
+    hinge_k = bending_scale * d_plate / 6.0 * w_e
     theta0 = dihedral_angles(rest, h)
     mass = np.zeros(n)
     np.add.at(mass, tris.ravel(), np.repeat(density * t * area0 / 3.0, 3))
@@ -339,6 +361,15 @@ def make_shell_model(
                        theta0, mass, free, h_char, force_scale)
     object.__setattr__(model, "_pattern", _build_pattern(model))
     return model
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cross product of (..., 3) arrays (cheaper than np.cross for many small rows)."""
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    out[..., 0] = a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1]
+    out[..., 1] = a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2]
+    out[..., 2] = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+    return out
 
 
 def _elem_dofs(nodes: np.ndarray) -> np.ndarray:
@@ -359,7 +390,9 @@ def _build_pattern(model: ShellModel) -> _Pattern:
     blocks = [model.triangles]
     if model.bending_scale > 0 and len(model.hinges):
         blocks.append(model.hinges)
-    blocks += list(model.cavities)
+    free_node = (~model.fixed).any(axis=1)
+    cav_active = tuple(np.nonzero(free_node[c].any(axis=1))[0] for c in model.cavities)
+    blocks += [c[a] for c, a in zip(model.cavities, cav_active)]
     for b in blocks:
         r, c = _pairs(_elem_dofs(b))
         rows.append(r)
@@ -381,7 +414,11 @@ def _build_pattern(model: ShellModel) -> _Pattern:
     indptr = np.searchsorted(ur, np.arange(nf + 1)).astype(np.int64)
     dkey = np.arange(nf) * nf + np.arange(nf)
     diag_slot = np.searchsorted(uniq, dkey)
-    return _Pattern(keep, slot.astype(np.int64), indptr, uc.astype(np.int64), len(uniq), nf, diag_slot, fidx)
+    slot_all = np.full(len(r), len(uniq), np.int64)
+    slot_all[keep] = slot
+    return _Pattern(slot_all, indptr, uc.astype(np.int64), len(uniq), nf, diag_slot, fidx, cav_active,
+                    tuple(_elem_dofs(c).ravel() for c in model.cavities), _elem_dofs(model.triangles).ravel(),
+                    _elem_dofs(model.hinges).ravel())
 
 
 def shell_rest_state(model: ShellModel) -> ShellState:
@@ -437,12 +474,17 @@ def membrane_energy(model: ShellModel, x: np.ndarray, order: int = 2):
     d2J[:, 0, :, 1, :] = off
     d2J[:, 1, :, 0, :] = np.swapaxes(off, 1, 2)
     Jm2 = 1.0 / J**2
-    d2I = (2 * np.einsum("ij,kl->ikjl", np.eye(2), eye)[None]
-           + 2 * (Jm2 / J)[:, None, None, None, None] * np.einsum("tci,tdj->tcidj", dJ, dJ)
-           - Jm2[:, None, None, None, None] * d2J)
-    d2W = (w2[:, None, None, None, None] * np.einsum("tci,tdj->tcidj", dI, dI)
-           + w1[:, None, None, None, None] * d2I)
-    hess = vol[:, None, None, None, None] * np.einsum("tvc,tcidj,tud->tviuj", wv, d2W, wv, optimize=True)
+    nt = len(tri)
+    dJf = dJ.reshape(nt, 6)
+    dIf = dI.reshape(nt, 6)
+    d2W = (2 * w1)[:, None, None] * np.eye(6) + (w1 * 2 * Jm2 / J)[:, None, None] * (dJf[:, :, None] * dJf[:, None, :])
+    d2W -= (w1 * Jm2)[:, None, None] * d2J.reshape(nt, 6, 6)
+    d2W += w2[:, None, None] * (dIf[:, :, None] * dIf[:, None, :])
+    d2W *= vol[:, None, None]
+    # hess[t, v, i, u, j] = sum_cd wv[t, v, c] d2W[t, c, i, d, j] wv[t, u, d]
+    tmp = (wv @ d2W.reshape(nt, 2, 18)).reshape(nt, 9, 2, 3)  # [t, (v i), d, j]
+    tmp = np.swapaxes(tmp, 2, 3) @ np.swapaxes(wv, 1, 2)[:, None]  # [t, (v i), j, u]
+    hess = np.swapaxes(tmp, 2, 3).reshape(nt, 3, 3, 3, 3)
     return e, grad, hess
 
 
@@ -453,19 +495,21 @@ def dihedral_angles(x: np.ndarray, hinges: np.ndarray) -> np.ndarray:
     """
     p = x[hinges]
     e = p[:, 1] - p[:, 0]
-    n1 = np.cross(e, p[:, 2] - p[:, 0])
-    n2 = np.cross(p[:, 3] - p[:, 0], e)
+    n1 = _cross(e, p[:, 2] - p[:, 0])
+    n2 = _cross(p[:, 3] - p[:, 0], e)
     en = e / np.linalg.norm(e, axis=1, keepdims=True)
-    s = np.einsum("hi,hi->h", np.cross(n1, n2), en)
+    s = np.einsum("hi,hi->h", _cross(n1, n2), en)
     c = np.einsum("hi,hi->h", n1, n2)
     return np.arctan2(s, c)
 
 
-def bending_energy(model: ShellModel, x: np.ndarray, order: int = 2):
+def bending_energy(model: ShellModel, x: np.ndarray, order: int = 2, gauss_newton: bool = False):
     """Hinge bending energy.
 
     x : (N, 3) float64, metres
     returns (energy (H,) J, grad (H, 4, 3) N, hess (H, 4, 3, 4, 3) N/m or None)
+    ``gauss_newton``: Hessian ``2 k grad(theta) grad(theta)^T`` only (positive semi-definite,
+    exact at the rest angle; about 5x cheaper); otherwise the exact Hessian.
     """
     h = model.hinges
     k = model.hinge_k
@@ -478,8 +522,8 @@ def bending_energy(model: ShellModel, x: np.ndarray, order: int = 2):
     e = p[:, 1] - p[:, 0]
     a = p[:, 2] - p[:, 0]
     b = p[:, 3] - p[:, 0]
-    n1 = np.cross(e, a)
-    n2 = np.cross(b, e)
+    n1 = _cross(e, a)
+    n2 = _cross(b, e)
     A1 = np.einsum("hi,hi->h", n1, n1)
     A2 = np.einsum("hi,hi->h", n2, n2)
     E = np.einsum("hi,hi->h", e, e)
@@ -497,32 +541,40 @@ def bending_energy(model: ShellModel, x: np.ndarray, order: int = 2):
     if order == 1:
         return e_b, grad, None
     nh = len(h)
+    if gauss_newton:
+        gf = gt.reshape(nh, 12)
+        hess = (2 * k)[:, None, None] * (gf[:, :, None] * gf[:, None, :])
+        return e_b, grad, hess.reshape(nh, 4, 3, 4, 3)
     Z = np.zeros((nh, 3, 3))
     Sa, Se, Sb = _skew(a), _skew(e), _skew(b)
-    Dn1 = np.stack([Sa - Se, -Sa, Se, Z], 2)  # (H, 3, 4, 3)
-    Dn2 = np.stack([Se - Sb, Sb, Z, -Se], 2)
+    Dn1 = np.concatenate([Sa - Se, -Sa, Se, Z], 2)  # (H, 3, 12)
+    Dn2 = np.concatenate([Se - Sb, Sb, Z, -Se], 2)
     eye = np.eye(3)
-    P1 = eye / A1[:, None, None] - 2 * np.einsum("hi,hj->hij", n1, n1) / (A1**2)[:, None, None]
-    P2 = eye / A2[:, None, None] - 2 * np.einsum("hi,hj->hij", n2, n2) / (A2**2)[:, None, None]
+    P1 = eye / A1[:, None, None] - 2 * (n1[:, :, None] * n1[:, None, :]) / (A1**2)[:, None, None]
+    P2 = eye / A2[:, None, None] - 2 * (n2[:, :, None] * n2[:, None, :]) / (A2**2)[:, None, None]
     eh = e / le[:, None]
     zero = np.zeros((nh, 3))
-    dle = np.stack([-eh, eh, zero, zero], 1)  # (H, 4, 3)
-    Dg2 = -(np.einsum("hi,hbj->hibj", m1, dle) + le[:, None, None, None] * np.einsum("hik,hkbj->hibj", P1, Dn1))
-    Dg3 = -(np.einsum("hi,hbj->hibj", m2, dle) + le[:, None, None, None] * np.einsum("hik,hkbj->hibj", P2, Dn2))
+    dle = np.concatenate([-eh, eh, zero, zero], 1)  # (H, 12)
+    lc = le[:, None, None]
+    Dg2 = -(m1[:, :, None] * dle[:, None, :] + lc * (P1 @ Dn1))  # (H, 3, 12)
+    Dg3 = -(m2[:, :, None] * dle[:, None, :] + lc * (P2 @ Dn2))
     ae = np.einsum("hi,hi->h", a, e)
     be = np.einsum("hi,hi->h", b, e)
-    ds2 = np.stack([(-e - a) / E[:, None] + 2 * (ae / E**2)[:, None] * e,
-                    a / E[:, None] - 2 * (ae / E**2)[:, None] * e, e / E[:, None], zero], 1)
-    ds3 = np.stack([(-e - b) / E[:, None] + 2 * (be / E**2)[:, None] * e,
-                    b / E[:, None] - 2 * (be / E**2)[:, None] * e, zero, e / E[:, None]], 1)
-    o2 = np.einsum("hi,hbj->hibj", g2, ds2)
-    o3 = np.einsum("hi,hbj->hibj", g3, ds3)
-    c4 = lambda s: s[:, None, None, None]  # noqa: E731
-    H0 = -c4(1 - s2) * Dg2 + o2 - c4(1 - s3) * Dg3 + o3
-    H1 = -c4(s2) * Dg2 - o2 - c4(s3) * Dg3 - o3
-    Ht = np.stack([H0, H1, Dg2, Dg3], 1)  # (H, 4, 3, 4, 3) d2theta/dx2
-    Ht = 0.5 * (Ht + np.transpose(Ht, (0, 3, 4, 1, 2)))
-    hess = (2 * k)[:, None, None, None, None] * (np.einsum("hai,hbj->haibj", gt, gt) + d[:, None, None, None, None] * Ht)
+    iE = (1.0 / E)[:, None]
+    ds2 = np.concatenate([(-e - a) * iE + 2 * (ae / E**2)[:, None] * e,
+                          a * iE - 2 * (ae / E**2)[:, None] * e, e * iE, zero], 1)  # (H, 12)
+    ds3 = np.concatenate([(-e - b) * iE + 2 * (be / E**2)[:, None] * e,
+                          b * iE - 2 * (be / E**2)[:, None] * e, zero, e * iE], 1)
+    o2 = g2[:, :, None] * ds2[:, None, :]
+    o3 = g3[:, :, None] * ds3[:, None, :]
+    c3 = lambda s: s[:, None, None]  # noqa: E731
+    H0 = -c3(1 - s2) * Dg2 + o2 - c3(1 - s3) * Dg3 + o3
+    H1 = -c3(s2) * Dg2 - o2 - c3(s3) * Dg3 - o3
+    Ht = np.concatenate([H0, H1, Dg2, Dg3], 1)  # (H, 12, 12) d2theta/dx2
+    Ht = 0.5 * (Ht + np.swapaxes(Ht, 1, 2))
+    gf = gt.reshape(nh, 12)
+    hess = (2 * k)[:, None, None] * (gf[:, :, None] * gf[:, None, :] + d[:, None, None] * Ht)
+    hess = hess.reshape(nh, 4, 3, 4, 3)
     return e_b, grad, hess
 
 
@@ -531,7 +583,7 @@ def cavity_volumes(model: ShellModel, x: np.ndarray) -> np.ndarray:
     out = np.zeros(model.n_cavities)
     for k, f in enumerate(model.cavities):
         p = x[f]
-        out[k] = np.einsum("fi,fi->", p[:, 0], np.cross(p[:, 1], p[:, 2])) / 6.0
+        out[k] = np.einsum("fi,fi->", p[:, 0], _cross(p[:, 1], p[:, 2])) / 6.0
     return out
 
 
@@ -540,14 +592,9 @@ def cavity_volume_grads(model: ShellModel, x: np.ndarray) -> np.ndarray:
     out = np.zeros((model.n_cavities,) + x.shape)
     for k, f in enumerate(model.cavities):
         p = x[f]
-        g = np.stack([np.cross(p[:, 1], p[:, 2]), np.cross(p[:, 2], p[:, 0]), np.cross(p[:, 0], p[:, 1])], 1) / 6.0
-        np.add.at(out[k], f.ravel(), g.reshape(-1, 3))
+        g = np.stack([_cross(p[:, 1], p[:, 2]), _cross(p[:, 2], p[:, 0]), _cross(p[:, 0], p[:, 1])], 1) / 6.0
+        out[k] = np.bincount(model._pattern.cav_dofs[k], weights=g.ravel(), minlength=x.size).reshape(x.shape)
     return out
-
-
-def _scatter_grad(n: int, nodes: np.ndarray, g: np.ndarray) -> np.ndarray:
-    out = np.bincount(_elem_dofs(nodes).ravel(), weights=g.ravel(), minlength=3 * n)
-    return out.reshape(n, 3)
 
 
 def shell_energy(
@@ -558,12 +605,14 @@ def shell_energy(
     forces: np.ndarray | None = None,
     inertia: tuple[np.ndarray, float] | None = None,
     order: int = 2,
+    bending_gauss_newton: bool = False,
 ) -> EnergyTerms:
     """Total potential ``Psi(x) = E_mem + E_bend - sum_k p_k V_k - f . x - m g . x (+ inertia)``.
 
     x : (N, 3) float64, metres; pressures : (K,) Pa; forces : (N, 3) N or None;
     inertia : (x_pred (N, 3) m, h s) for implicit Euler, or None.
-    ``order`` 0 energy only (grad/hess zero/None), 1 + gradient, 2 + sparse Hessian (free DOFs).
+    ``order`` 0 energy only (grad/hess zero/None), 1 + gradient, 2 + sparse Hessian (free DOFs);
+    ``bending_gauss_newton`` selects the cheaper bending Hessian (see :func:`bending_energy`).
     """
     n = model.n_nodes
     p = np.asarray(pressures, dtype=np.float64).reshape(model.n_cavities)
@@ -571,7 +620,7 @@ def shell_energy(
     energy = float(em.sum())
     use_b = model.bending_scale > 0 and len(model.hinges) > 0
     if use_b:
-        eb, gb, hb = bending_energy(model, x, order)
+        eb, gb, hb = bending_energy(model, x, order, bending_gauss_newton)
         energy += float(eb.sum())
     vols = cavity_volumes(model, x)
     energy -= float(p @ vols)
@@ -585,9 +634,11 @@ def shell_energy(
         energy += float(0.5 / hstep**2 * np.einsum("n,ni,ni->", model.mass, dx, dx))
     if order == 0:
         return EnergyTerms(energy, np.zeros_like(x), None, vols, np.zeros((model.n_cavities,) + x.shape))
-    grad = _scatter_grad(n, model.triangles, gm)
+    pat = model._pattern
+    grad = np.bincount(pat.tri_dofs, weights=gm.ravel(), minlength=3 * n)
     if use_b:
-        grad += _scatter_grad(n, model.hinges, gb)
+        grad += np.bincount(pat.hinge_dofs, weights=gb.ravel(), minlength=3 * n)
+    grad = grad.reshape(n, 3)
     vg = cavity_volume_grads(model, x)
     grad -= np.einsum("k,kni->ni", p, vg)
     grad -= fg
@@ -599,7 +650,7 @@ def shell_energy(
         if use_b:
             vals.append(hb.reshape(-1))
         for k, f in enumerate(model.cavities):
-            vals.append((-p[k] * mesh_volume_hess_blocks(x[f])).reshape(-1))
+            vals.append((-p[k] * mesh_volume_hess_blocks(x[f[model._pattern.cav_active[k]]])).reshape(-1))
         dg = np.zeros(3 * n)
         if inertia is not None:
             dg += np.repeat(model.mass, 3) / hstep**2
@@ -610,7 +661,7 @@ def shell_energy(
 
 def _assemble(model: ShellModel, vals: np.ndarray) -> sp.csr_matrix:
     pat = model._pattern
-    data = np.bincount(pat.slot, weights=vals[pat.keep], minlength=pat.nnz)
+    data = np.bincount(pat.slot, weights=vals, minlength=pat.nnz + 1)[: pat.nnz]
     return sp.csr_matrix((data, pat.indices, pat.indptr), shape=(pat.n_free, pat.n_free))
 
 
@@ -625,108 +676,173 @@ class _Attempt(NamedTuple):
     residual: float
 
 
-def _factor_solve(A: sp.spmatrix, rhs: np.ndarray) -> np.ndarray | None:
+def _factor(A: sp.spmatrix):
+    """SuperLU factorisation (minimum-degree ordering on A^T + A), or None if singular."""
     try:
-        lu = spla.splu(A.tocsc(), permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True})
-        d = lu.solve(rhs)
+        return spla.splu(A.tocsc(), permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True})
     except (RuntimeError, ValueError):
         return None
-    if not np.all(np.isfinite(d)):
+
+
+def _lu_solve(lu, rhs: np.ndarray) -> np.ndarray | None:
+    if lu is None:
         return None
-    return d
+    d = lu.solve(rhs)
+    return d if np.all(np.isfinite(d)) else None
+
+
+class SolverCache:
+    """Optional warm-start memory between steps: the last sparse factorisation.
+
+    Pass the same instance to successive :func:`shell_step` calls of one model (one per
+    simulated sequence, not shared between threads). The first Newton iteration of a step then
+    tries a chord step with the previous frame's factorisation, which at a high frame rate is
+    usually enough for a few cheap iterations instead of new factorisations. Results agree with
+    a solve without cache to the solver tolerance.
+    """
+
+    def __init__(self) -> None:
+        self.key: tuple | None = None
+        self.lu = None
+
+    def clear(self) -> None:
+        self.key = None
+        self.lu = None
 
 
 def _newton(model: ShellModel, x0: np.ndarray, p0: np.ndarray, vtarget: np.ndarray,
-            forces: np.ndarray | None, inertia, opts: SolverOptions) -> _Attempt:
-    """Newton from ``x0`` for prescribed pressures (where ``vtarget`` is NaN) / volumes."""
+            forces: np.ndarray | None, inertia, opts: SolverOptions,
+            cache: SolverCache | None = None) -> _Attempt:
+    """Newton from ``x0`` for prescribed pressures (where ``vtarget`` is NaN) / volumes.
+
+    Pressure control minimises the total potential (Armijo backtracking on the energy);
+    volume control solves the KKT system of ``Psi - sum p_k (V_k - V_k*)`` with a
+    backtracking line search on the squared KKT residual. After a full Newton step the
+    factorisation is reused (chord step) while it keeps contracting the residual at least 3x per step.
+    """
     pat = model._pattern
     free = model.free
+    nf = pat.n_free
     vc = np.nonzero(np.isfinite(vtarget))[0]  # volume-controlled cavities
     nvc = len(vc)
     x = x0.copy()
     p = p0.copy()
     tol_f = opts.rtol_force * model.force_scale
-    vscale = np.maximum(np.abs(vtarget[vc]) if nvc else np.zeros(0), model.h_char**3)
+    vscale = np.maximum(np.abs(vtarget[vc]), model.h_char**3)
     tol_v = opts.rtol_volume * vscale
-    # scale of the volume rows in the KKT merit (forces per volume error)
-    vrow = model.force_scale / model.h_char**3
+    vrow = model.force_scale / model.h_char**3  # weight of volume errors in the KKT merit
+    gn = opts.bending_hessian == "gauss_newton"
     shift = 0.0
-    dscale = 1.0
+    key = (id(model), tuple(vc.tolist()), inertia is None)
+    lu = cache.lu if cache is not None and cache.key == key else None
+    res_prev = np.inf
     res = np.inf
+
+    def energy(xt, pt, order):
+        return shell_energy(model, xt, pt, forces=forces, inertia=inertia, order=order, bending_gauss_newton=gn)
+
+    def merit_of(tt):
+        if nvc == 0:
+            return tt.energy
+        gg = tt.grad.ravel()[free]
+        vv = (tt.volumes[vc] - vtarget[vc]) * vrow
+        return float(gg @ gg + vv @ vv)
+
+    def accept(m0, mt, tt, g, step_slope):
+        """Armijo decrease, or (energy flat to rounding) a smaller residual."""
+        if not np.isfinite(mt):
+            return False
+        if mt <= m0 + 1e-4 * step_slope:
+            return True
+        if nvc == 0 and abs(mt - m0) <= 1e-11 * (abs(m0) + model.force_scale * model.h_char):
+            gt_ = tt.grad.ravel()[free]
+            return bool(np.max(np.abs(gt_)) < np.max(np.abs(g)))
+        return False
+
+    t = energy(x, p, 1)
     for it in range(1, opts.max_iter + 1):
-        t = shell_energy(model, x, p, forces=forces, inertia=inertia, order=2)
         g = t.grad.ravel()[free]
-        if not np.all(np.isfinite(g)) or not np.isfinite(t.energy):
+        if not (np.all(np.isfinite(g)) and np.isfinite(t.energy)):
             return _Attempt(x, p, False, it, np.inf)
         res = float(np.max(np.abs(g))) if g.size else 0.0
         verr = t.volumes[vc] - vtarget[vc]
         if res <= tol_f and np.all(np.abs(verr) <= tol_v):
             return _Attempt(x, p, True, it - 1, res)
-        H = t.hess
-        dscale = float(np.mean(np.abs(H.diagonal()))) or 1.0
-        if nvc:
-            G = t.vol_grads[vc].reshape(nvc, -1)[:, free].T  # (n_free, nvc)
-        for attempt in range(12):
-            Hs = H
-            if shift > 0:
-                Hs = H + sp.diags(np.full(pat.n_free, shift * dscale))
-            if nvc == 0:
-                d = _factor_solve(Hs, -g)
-                ok = d is not None and float(g @ d) < -1e-14 * np.linalg.norm(g) * np.linalg.norm(d)
-                dp = np.zeros(0)
+        log.debug("it %d res %.3e E %.6e lu %s shift %.1e", it, res, t.energy, lu is not None, shift)
+        if res > 0.3 * res_prev:
+            lu = None  # the old factorisation no longer contracts fast enough
+        res_prev = res
+        G = t.vol_grads[vc].reshape(nvc, -1)[:, free].T if nvc else None  # (n_free, nvc)
+        m0 = merit_of(t)
+        rhs = np.concatenate([-g, verr])
+        # 1) chord step with the previous factorisation (full step only)
+        if lu is not None:
+            sol = _lu_solve(lu, rhs)
+            if sol is not None and (nvc or float(g @ sol[:nf]) < 0):
+                xt = x.copy()
+                xt.reshape(-1)[free] += sol[:nf]
+                pt = p.copy()
+                pt[vc] += sol[nf:]
+                tt = energy(xt, pt, 1)
+                mt = merit_of(tt)
+                slope = float(g @ sol[:nf]) if nvc == 0 else -2.0 * m0
+                if accept(m0, mt, tt, g, slope):
+                    x, p, t = xt, pt, tt
+                    continue
+            lu = None
+        # 2) Newton step with a fresh Hessian, shifted when needed
+        H = energy(x, p, 2).hess
+        log.debug("refactor at it %d", it)
+        dscale = float(np.mean(np.abs(H.diagonal()))) if nf else 1.0
+        dscale = dscale or 1.0
+        sol = None
+        for _ in range(14):
+            Hs = H if shift == 0 else H + sp.diags(np.full(nf, shift * dscale))
+            if nvc:
+                A = sp.bmat([[Hs, sp.csr_matrix(-G)], [sp.csr_matrix(-G.T), None]], format="csc")
             else:
-                K = sp.bmat([[Hs, sp.csr_matrix(-G)], [sp.csr_matrix(-G.T), None]], format="csc")
-                sol = _factor_solve(K, np.concatenate([-g, verr]))
-                ok = sol is not None
-                if ok:
-                    d, dp = sol[:pat.n_free], sol[pat.n_free:]
+                A = Hs
+            lu_try = _factor(A)
+            sol = _lu_solve(lu_try, rhs)
+            ok = sol is not None
+            if ok and nvc == 0:
+                d = sol[:nf]
+                ok = float(g @ d) < -1e-12 * np.linalg.norm(g) * np.linalg.norm(d)
             if ok:
                 break
             shift = max(1e-8, shift * 10)
         else:
             return _Attempt(x, p, False, it, res)
+        lu = lu_try if shift == 0 else None
+        if cache is not None and lu is not None:
+            cache.key, cache.lu = key, lu
         shift = shift * 0.1 if shift > 1e-8 else 0.0
-        # line search
-        def merit(xt, pt, terms=None):
-            if nvc == 0:
-                return shell_energy(model, xt, pt, forces=forces, inertia=inertia, order=0).energy
-            tt = shell_energy(model, xt, pt, forces=forces, inertia=inertia, order=1)
-            gg = tt.grad.ravel()[free]
-            vv = (tt.volumes[vc] - vtarget[vc]) * vrow
-            return float(gg @ gg + vv @ vv)
-
-        if nvc == 0:
-            m0 = t.energy
-            slope = float(g @ d)
-        else:
-            m0 = float(g @ g + (verr * vrow) @ (verr * vrow))
-            slope = -2.0 * m0
+        d, dp = sol[:nf], sol[nf:]
+        slope = float(g @ d) if nvc == 0 else -2.0 * m0
         alpha = 1.0
         accepted = False
         for _ in range(30):
             xt = x.copy()
             xt.reshape(-1)[free] += alpha * d
             pt = p.copy()
-            if nvc:
-                pt[vc] += alpha * dp
-            mt = merit(xt, pt)
-            if np.isfinite(mt) and mt <= m0 + 1e-4 * alpha * slope:
+            pt[vc] += alpha * dp
+            tt = energy(xt, pt, 1)
+            mt = merit_of(tt)
+            if accept(m0, mt, tt, g, alpha * slope):
                 accepted = True
                 break
             alpha *= 0.5
         if not accepted:
-            # accept a tiny step only if it does not make things worse; else give up
-            if np.isfinite(mt) and mt <= m0:
-                pass
-            else:
-                shift = max(shift * 100, 1e-4)
-                continue
-        x, p = xt, pt
-    t = shell_energy(model, x, p, forces=forces, inertia=inertia, order=1)
+            shift = max(shift * 100, 1e-4)  # distrust the model: take a more gradient-like step
+            lu = None
+            continue
+        if alpha < 1.0:
+            lu = None
+        x, p, t = xt, pt, tt
     g = t.grad.ravel()[free]
     res = float(np.max(np.abs(g))) if g.size else 0.0
     verr = t.volumes[vc] - vtarget[vc]
-    conv = bool(res <= tol_f and np.all(np.abs(verr) <= tol_v))
+    conv = bool(np.isfinite(res) and res <= tol_f and np.all(np.abs(verr) <= tol_v))
     return _Attempt(x, p, conv, opts.max_iter, res)
 
 
@@ -749,12 +865,13 @@ def _check_inputs(model: ShellModel, inputs: ShellInputs) -> tuple[np.ndarray, n
 
 
 def shell_step(model: ShellModel, state: ShellState, inputs: ShellInputs,
-               options: SolverOptions = SolverOptions()) -> ShellStepResult:
+               options: SolverOptions = SolverOptions(), cache: SolverCache | None = None) -> ShellStepResult:
     """Advance to equilibrium under ``inputs`` (quasi-static), or one implicit-Euler step (``options.dt``).
 
     Warm-starts from ``state``. On failure the increment from the state's pressures / volumes /
     prescribed positions to the inputs' is split into 2, 4, ... ``options.max_substeps``
-    substeps. The returned ``converged`` is False when that did not help either.
+    substeps. The returned ``converged`` is False when that did not help either. ``cache``
+    (a :class:`SolverCache`) reuses the previous step's factorisation (faster at high frame rates).
     """
     p_in, v_in = _check_inputs(model, inputs)
     fixed = model.fixed
@@ -789,7 +906,7 @@ def shell_step(model: ShellModel, state: ShellState, inputs: ShellInputs,
                 inertia = (x_pred, h)
             else:
                 x_guess = x
-            att = _newton(model, x_guess, pp, v_tgt, inputs.forces, inertia, options)
+            att = _newton(model, x_guess, pp, v_tgt, inputs.forces, inertia, options, cache)
             total_it += att.iterations
             last = att
             if not att.converged:
@@ -817,5 +934,4 @@ def solve_static(model: ShellModel, inputs: ShellInputs, state: ShellState | Non
                  options: SolverOptions = SolverOptions()) -> ShellStepResult:
     """Quasi-static equilibrium under ``inputs``, warm-started from ``state`` (default: rest)."""
     st = shell_rest_state(model) if state is None else state
-    return shell_step(model, st, inputs, SolverOptions(options.rtol_force, options.rtol_volume,
-                                                       options.max_iter, options.max_substeps, 0.0))
+    return shell_step(model, st, inputs, dataclasses.replace(options, dt=0.0))

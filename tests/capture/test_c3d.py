@@ -49,3 +49,40 @@ def test_not_c3d(tmp_path):
     p.write_bytes(b"\x02\x50" + b"\x00" * 20)  # a C3D signature with nothing behind it
     with pytest.raises(FormatError):
         read_c3d(p)
+
+
+def _entries(data: bytes):
+    """(position, group id) of each parameter-section entry of a little-endian C3D."""
+    import struct
+
+    pos = (data[0] - 1) * 512 + 4
+    out = []
+    while True:
+        nchars, gid = abs(struct.unpack_from("b", data, pos)[0]), struct.unpack_from("b", data, pos + 1)[0]
+        if nchars == 0:
+            return out
+        out.append((pos, gid))
+        nxt = struct.unpack_from("<h", data, pos + 2 + nchars)[0]
+        if nxt == 0:
+            return out
+        pos = pos + 2 + nchars + nxt
+
+
+def test_corrupt_parameter_section_is_format_error(tmp_path):
+    """ezc3d can crash on a corrupt parameter section: the structure is checked first."""
+    p = write_c3d(make_capture(seed=0, n_frames=5), tmp_path / "c.c3d")
+    data = bytearray(p.read_bytes())
+    entries = _entries(bytes(data))
+    assert any(g < 0 for _, g in entries) and any(g > 0 for _, g in entries)
+    pos = next(q for q, g in entries if g > 0)
+    bad = bytearray(data)
+    bad[pos + 1] = 99  # parameter of a group that does not exist
+    (tmp_path / "g.c3d").write_bytes(bytes(bad))
+    with pytest.raises(FormatError, match="belongs to no group"):
+        read_c3d(tmp_path / "g.c3d")
+    nchars = abs(int.from_bytes(data[pos:pos + 1], "little", signed=True))
+    bad = bytearray(data)
+    bad[pos + 2 + nchars + 2 + 1] = 144  # 144 dimensions
+    (tmp_path / "d.c3d").write_bytes(bytes(bad))
+    with pytest.raises(FormatError, match="dimensions|overruns"):
+        read_c3d(tmp_path / "d.c3d")

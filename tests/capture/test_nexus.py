@@ -324,3 +324,27 @@ def test_error_bad_sidecar(tmp_path):
     sidecar_path(p).write_text("{not json")
     e = _err(p)
     assert e.path.endswith(".softsense.json")
+
+
+def test_interleaved_devices_round_trip(tmp_path):
+    an = Analogs(np.arange(12.0).reshape(4, 3), ("a", "b", "c"), ("A", "B", "A"), ("V", "V", "V"), 200.0, 0.0)
+    m = Markers(np.zeros((2, 1, 3)), ("s:m",), 100.0, 1)
+    write_nexus(Capture(markers=m, analogs=an), tmp_path / "i.csv")
+    back = read_nexus(tmp_path / "i.csv").analogs
+    assert back.devices == ("A", "B", "A") and back.channels == ("a", "b", "c")
+
+
+def test_write_rejects_unrepresentable(tmp_path):
+    m = Markers(np.zeros((2, 1, 3)), ("s:m",), 100.0, 1)
+    an = Analogs(np.zeros((3, 1)), ("a",), ("A",), ("V",), 150.0, 0.0)
+    with pytest.raises(ValueError, match="integer multiple"):
+        write_nexus(Capture(markers=m, analogs=an), tmp_path / "x.csv")
+    an = Analogs(np.zeros((4, 1)), ("a",), ("A",), ("V",), 200.0, 0.0013)
+    with pytest.raises(ValueError, match="frame grid"):
+        write_nexus(Capture(markers=m, analogs=an), tmp_path / "x.csv")
+    assert not (tmp_path / "x.csv").exists()
+
+
+def test_error_blank_line_inside_data(tmp_path):
+    e = _err(_w(tmp_path, TRAJ.replace("\n2,0,", "\n,,,,,,,\n2,0,")))
+    assert e.line == 8 and "unexpected row" in e.message

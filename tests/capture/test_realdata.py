@@ -158,3 +158,37 @@ def test_inspect_real_files(nexus_dir, capsys):
     assert a["time_span_s"] == [0.0, pytest.approx(5.7995)]
     c = files[2]
     assert c["format"] == "c3d" and c["markers"]["gaps"] == 305 and c["analogs"]["samples"] == 11600
+
+
+_MUTATE = r"""
+import sys
+from pathlib import Path
+from softsense.capture.c3d import read_c3d
+from softsense.errors import FormatError
+src = Path(sys.argv[1]).read_bytes()
+out = Path(sys.argv[2])
+for case in sys.argv[3:]:
+    b = bytearray(src)
+    for m in case.split("+"):
+        i, v = map(int, m.split(":"))
+        b[i] = v
+    out.write_bytes(bytes(b))
+    try:
+        read_c3d(out)
+        print("read")
+    except FormatError:
+        print("FormatError")
+"""
+
+
+def test_corrupt_real_c3d_is_format_error_not_a_crash(nexus_dir, tmp_path):
+    """Byte mutations of the real file that crash ezc3d itself (found by fuzzing) are caught first:
+    a parameter turned into a group (2702), ANALOG:SCALE / ANALOG:OFFSET renamed (7975, 8137)."""
+    import subprocess
+    import sys
+
+    cases = ["2702:133", "2702:255", "7975:70", "8137:81"]
+    r = subprocess.run([sys.executable, "-c", _MUTATE, str(nexus_dir / "markers_analogs.c3d"),
+                        str(tmp_path / "m.c3d"), *cases], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split() == ["FormatError"] * len(cases)

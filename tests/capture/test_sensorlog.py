@@ -104,3 +104,17 @@ def test_error_bad_header_json(tmp_path):
     with pytest.raises(FormatError) as e:
         read_sensor_log(p)
     assert e.value.line == 2
+
+
+@settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(st.binary(max_size=200), st.booleans())
+def test_garbage_only_format_error(tmp_path, data, with_header):
+    p = tmp_path / "g.log"
+    head = b"# softsense-sensorlog 1\n# {\"channels\": [\"a\"], \"units\": [\"V\"], \"rate\": 10}\n" \
+           b"host_time_s,device_time_us,seq,a\n"
+    p.write_bytes((head if with_header else b"") + data)
+    try:
+        log = read_sensor_log(p)
+    except FormatError:
+        return
+    assert log.capture.analogs.n_channels == 1

@@ -240,3 +240,38 @@ def test_cable_taut_bending_keeps_cable_length(model):
     assert st.cable_taut and st.cable_tension > 0
     assert np.linalg.norm(st.p) == pytest.approx(model.cable_length, abs=1e-12)
     assert np.arccos(normal(st)[2]) > np.deg2rad(10)
+
+
+# ------------------------------------------------------------------------------ compiled vs numpy
+
+def test_compiled_and_numpy_paths_agree(model, rest):
+    """The numba kernels (when installed) and the numpy reference give the same gradient and equilibria."""
+    from softsense.sim import joint as J
+
+    fast = J._fast_kernels()
+    if fast is None:
+        pytest.skip("numba not installed (or SOFTSENSE_NO_NUMBA set): only the numpy path exists")
+    rng = np.random.default_rng(11)
+    st = rest
+    for k in range(8):
+        inp = JointInputs(rng.uniform(0, 60 * KPA, 3), float(rng.uniform(0, 0.5)), rng.normal(0, 1, 3),
+                          rng.normal(0, 0.02, 3))
+        args = J._check_inputs(model, inp)
+        q = np.concatenate([rng.normal(0, 0.3, 3), [*rng.normal(0, 0.01, 2), rng.uniform(0.02, 0.07)]])
+        g_ref = joint_gradient(model, q, inp)
+        g_fast = np.empty(6)
+        fast["grad"](q, J._pack(model, args), g_fast)
+        np.testing.assert_allclose(g_fast, g_ref, rtol=1e-12, atol=1e-12 * np.abs(g_ref).max())
+        ref = J._newton(model, st.q, st.cable_taut, args)
+        out = fast["newton"](st.q.copy(), bool(st.cable_taut), J._pack(model, args))
+        assert ref.converged and out[3]
+        np.testing.assert_allclose(out[0], ref.q, atol=1e-10)
+        assert out[2] == ref.active and out[1] == pytest.approx(ref.lam, abs=1e-6)
+        st = J.joint_state_from_q(model, ref.q, inp, ref.lam, ref.active)
+
+
+def test_mirror_symmetry_about_the_b1_plane(model):
+    """Equal pressures in B2 and B3: the joint bends in the y-z plane (through B1), no torsion."""
+    st = solve(model, [10 * KPA, 45 * KPA, 45 * KPA], payload=0.3)
+    assert abs(st.p[0]) < 1e-10 and abs(st.rotvec[1]) < 1e-9 and abs(st.rotvec[2]) < 1e-9
+    assert st.rotvec[0] < -0.05  # B2/B3 extend, the top tilts towards +y (B1, the short side)

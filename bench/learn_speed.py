@@ -1,0 +1,202 @@
+"""Learning benchmarks; prints one JSON document.
+
+Sections (``--sections``, comma-separated; default all):
+
+* ``latency``: single-window prediction latency (batch 1, one thread) of the LSTM and FNN through
+  the runtime's paths: TorchScript ``model.ts`` (torch.from_numpy + call + .numpy()), the
+  torch-free numpy forward pass from ``weights.safetensors`` (softsense.learn.npz_predict), and
+  eager torch for reference. p50/p99 over ``--calls`` calls after a warm-up, best of
+  ``--repeats`` runs (the machine is shared: the best run is the least disturbed one).
+* ``train``: LSTM training time on a paper-size joint dataset (``--n-train`` = 168,251 training
+  and ``--n-val`` = 50,510 validation windows of 10 x 12, synthetic) with the default
+  hyper-parameters: ``--epochs`` epochs are timed and the full run extrapolated to
+  ``max_epochs`` (an upper bound: early stopping usually ends sooner). ``--full`` trains to the
+  end instead.
+* ``svr``: exact SVR (``max_samples`` subsample) vs the Nystroem approximation on all of
+  ``--svr-n`` synthetic joint windows: fit/predict times, test errors (RMSE / target std) and the
+  difference between the two.
+
+Usage: ``.venv/bin/python bench/learn_speed.py [--sections latency,train,svr] [--quick]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import torch  # noqa: E402
+
+from softsense.learn.modeldir import load_weight_arrays, save_model  # noqa: E402
+from softsense.learn.models import make_model, synthetic_problem  # noqa: E402
+from softsense.learn.npz_predict import make_numpy_forward  # noqa: E402
+
+INFO = {"robot": "joint", "channels": [f"LDR{i:02d}" for i in range(1, 13)], "sensor_rate": 1000.0,
+        "marker_rate": 100.0, "tool": "bench/learn_speed.py"}
+
+
+def _percentiles(fn, x_list, calls: int, warmup: int) -> dict:
+    for i in range(warmup):
+        fn(x_list[i % len(x_list)])
+    t = np.empty(calls)
+    clock = time.perf_counter_ns
+    for i in range(calls):
+        x = x_list[i % len(x_list)]
+        t0 = clock()
+        fn(x)
+        t[i] = clock() - t0
+    t /= 1e6  # ms
+    return {"p50_ms": float(np.percentile(t, 50)), "p99_ms": float(np.percentile(t, 99)),
+            "mean_ms": float(t.mean())}
+
+
+def _best(runs: list[dict]) -> dict:
+    best = min(runs, key=lambda r: r["p99_ms"])
+    return {**{k: round(v, 5) for k, v in best.items()},
+            "p99_ms_all_runs": [round(r["p99_ms"], 5) for r in runs]}
+
+
+def bench_latency(calls: int, repeats: int) -> dict:
+    torch.set_num_threads(1)
+    tr = synthetic_problem(2000, seed=1)
+    xs = [tr.X[i:i + 1].copy() for i in range(256)]
+    out = {"threads": 1, "calls": calls, "repeats": repeats, "batch": 1}
+    with tempfile.TemporaryDirectory() as tmp:
+        for mt in ("lstm", "fnn"):
+            est = make_model(mt, max_epochs=2, num_threads=1).fit(tr.X, tr.Y, spec=tr.spec)
+            d = save_model(est, Path(tmp) / mt, info=INFO)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                ts = torch.jit.load(str(d / "model.ts"))
+            ts.eval()
+            fwd = make_numpy_forward(load_weight_arrays(d), mt)
+            net = est.net_
+
+            def call_ts(x, ts=ts):
+                with torch.inference_mode():
+                    return ts(torch.from_numpy(x)).numpy()
+
+            def call_eager(x, net=net):
+                with torch.inference_mode():
+                    return net(torch.from_numpy(x)).numpy()
+
+            # parity of the paths on the probe windows
+            a = np.concatenate([call_ts(x) for x in xs[:32]])
+            b = np.concatenate([fwd(x) for x in xs[:32]])
+            res = {"max_abs_diff_numpy_vs_torchscript": float(np.abs(a - b).max())}
+            for name, fn in (("torchscript", call_ts), ("numpy", fwd), ("torch_eager", call_eager)):
+                res[name] = _best([_percentiles(fn, xs, calls, 200) for _ in range(repeats)])
+            out[mt] = res
+    out["goals_ms"] = {"lstm_p99": 0.2, "fnn_p99": 0.05, "paper_lstm": 4.0, "paper_fnn": 1.0}
+    return out
+
+
+def bench_train(n_train: int, n_val: int, epochs: int, full: bool, threads: int) -> dict:
+    torch.set_num_threads(threads)
+    t0 = time.perf_counter()
+    tr = synthetic_problem(n_train, seed=1)
+    va = synthetic_problem(n_val, seed=2)
+    t_data = time.perf_counter() - t0
+    est0 = make_model("lstm")
+    max_epochs = est0.max_epochs
+    params = {} if full else {"max_epochs": epochs, "patience": epochs + 1}
+    times: list[float] = []
+    last = [time.perf_counter()]
+
+    def cb(p):
+        now = time.perf_counter()
+        times.append(now - last[0])
+        last[0] = now
+
+    t0 = time.perf_counter()
+    last[0] = t0
+    est = make_model("lstm", num_threads=threads, **params).fit(tr.X, tr.Y, spec=tr.spec, X_val=va.X, Y_val=va.Y,
+                                                                 progress=cb)
+    total = time.perf_counter() - t0
+    per_epoch = float(np.median(times))
+    res = {
+        "n_train": n_train, "n_val": n_val, "window": 10, "channels": 12, "threads": threads,
+        "hyperparameters": {k: v for k, v in est.get_params().items()},
+        "epoch_s": [round(t, 3) for t in times], "epoch_s_median": round(per_epoch, 3),
+        "fit_s": round(total, 2), "data_generation_s": round(t_data, 2),
+        "epochs_run": est.n_epochs_, "best_epoch": est.best_epoch_,
+        "final_val_loss": est.history_[-1]["val_loss"],
+    }
+    if not full:
+        res["extrapolated_full_run_s"] = round(per_epoch * max_epochs, 1)
+        res["extrapolation"] = f"median epoch time x max_epochs = {max_epochs} (upper bound; early stopping ends sooner)"
+    return res
+
+
+def bench_svr(n: int, n_test: int, max_samples: int) -> dict:
+    tr = synthetic_problem(n, seed=1)
+    te = synthetic_problem(n_test, seed=3)
+    sd = te.Y.std(0)
+
+    def err(yh):
+        r = np.sqrt((((yh - te.Y) / sd) ** 2).mean(0))
+        return {"rel_rmse_max": round(float(r.max()), 4), "rel_rmse_rms": round(float(np.sqrt((r ** 2).mean())), 4),
+                "rot_rmse": round(float(np.sqrt(((yh - te.Y)[:, :9] ** 2).mean())), 5),
+                "trans_rmse_mm": round(1e3 * float(np.sqrt(((yh - te.Y)[:, 9:] ** 2).mean())), 4)}
+
+    out = {"n_train": n, "n_test": n_test}
+    preds = {}
+    for name, mt, kw in (("svr", "svr", {"max_samples": max_samples}),
+                         ("svr_nystroem", "svr-nystroem", {}),
+                         ("mvlr", "mvlr", {})):
+        t0 = time.perf_counter()
+        est = make_model(mt, **kw).fit(tr.X, tr.Y, spec=tr.spec)
+        t_fit = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        p = est.predict(te.X)
+        t_pred = time.perf_counter() - t0
+        preds[name] = p
+        out[name] = {"params": est.get_params(), "fit_s": round(t_fit, 2), f"predict_{n_test}_s": round(t_pred, 3),
+                     **err(p), **({"n_support_union": est.training_info_["n_support_union"]} if mt == "svr" else {})}
+    d = preds["svr"] - preds["svr_nystroem"]
+    out["svr_vs_nystroem_rel_diff_rms"] = round(float(np.sqrt(((d / sd) ** 2).mean())), 4)
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sections", default="latency,train,svr")
+    ap.add_argument("--calls", type=int, default=2000)
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--n-train", type=int, default=168_251)
+    ap.add_argument("--n-val", type=int, default=50_510)
+    ap.add_argument("--epochs", type=int, default=2)
+    ap.add_argument("--threads", type=int, default=min(2, os.cpu_count() or 1))
+    ap.add_argument("--full", action="store_true", help="train the LSTM to the end (early stopping)")
+    ap.add_argument("--svr-n", type=int, default=20_000)
+    ap.add_argument("--svr-max-samples", type=int, default=5000)
+    ap.add_argument("--quick", action="store_true", help="small sizes (smoke test of the bench)")
+    args = ap.parse_args(argv)
+    if args.quick:
+        args.calls, args.repeats, args.n_train, args.n_val, args.epochs = 300, 1, 5000, 1000, 1
+        args.svr_n, args.svr_max_samples = 2000, 500
+    sections = [s.strip() for s in args.sections.split(",") if s.strip()]
+    result = {"torch": torch.__version__, "numpy": np.__version__, "cpu_count": os.cpu_count(),
+              "loadavg_at_start": list(os.getloadavg())}
+    if "latency" in sections:
+        result["latency"] = bench_latency(args.calls, args.repeats)
+    if "train" in sections:
+        result["train_lstm"] = bench_train(args.n_train, args.n_val, args.epochs, args.full, args.threads)
+    if "svr" in sections:
+        result["svr"] = bench_svr(args.svr_n, 2000, args.svr_max_samples)
+    result["loadavg_at_end"] = list(os.getloadavg())
+    print(json.dumps(result, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,413 @@
+"""CLI commands of the learning layer: dataset, train, evaluate, report, study, finetune.
+
+Registered in :mod:`softsense.cli` as ``softsense.learn.commands:<name>`` (``configure_<name>``
+and ``run_<name>``). Every command raises :class:`softsense.errors.SoftsenseError` for user
+errors (the CLI prints one line and exits 2) and writes its outputs atomically.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import logging
+import shutil
+import sys
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from typing import Any
+
+from softsense.errors import ConfigError
+
+__all__ = [
+    "configure_dataset", "run_dataset",
+    "configure_train", "run_train",
+    "configure_evaluate", "run_evaluate",
+    "configure_report", "run_report",
+    "configure_study", "run_study",
+    "configure_finetune", "run_finetune",
+]
+
+log = logging.getLogger(__name__)
+
+MODEL_CHOICES = ("lstm", "fnn", "svr", "svr-nystroem", "mvlr")
+
+
+# ----------------------------------------------------------------------------- helpers
+
+
+def _read_captures(paths: Sequence[str]) -> list:
+    """Captures from paths; ``markers.csv,devices.csv`` (comma-joined) merges a Nexus CSV pair."""
+    from softsense.capture.io import read_capture
+
+    out = []
+    for p in paths:
+        parts = [q for q in str(p).split(",") if q]
+        for q in parts:
+            if not Path(q).exists():
+                raise ConfigError(f"capture file {q} does not exist")
+        out.append(read_capture(parts if len(parts) > 1 else parts[0]))
+    return out
+
+
+def _console(stderr: bool = True):
+    from rich.console import Console
+
+    return Console(stderr=stderr)
+
+
+@contextlib.contextmanager
+def _fit_progress(label: str, enabled: bool = True) -> Iterator[Any]:
+    """A rich progress bar fed by the estimators' FitProgress callbacks (on stderr)."""
+    if not enabled:
+        yield None
+        return
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    with Progress(TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+                  TextColumn("{task.fields[loss]}"), TimeElapsedColumn(), console=_console(), transient=False) as prog:
+        task = prog.add_task(label, total=None, loss="")
+
+        def cb(p) -> None:
+            loss = ""
+            if p.phase == "epoch":
+                loss = f"train {p.train_loss:.4g}" + ("" if p.val_loss != p.val_loss else f"  val {p.val_loss:.4g}")
+            prog.update(task, completed=p.step, total=p.total, loss=loss,
+                        description=f"{label} ({p.phase})")
+        yield cb
+
+
+@contextlib.contextmanager
+def _study_progress(label: str) -> Iterator[Any]:
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    with Progress(TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+                  TimeElapsedColumn(), console=_console()) as prog:
+        task = prog.add_task(label, total=None)
+
+        def cb(job: str, done: int, total: int) -> None:
+            prog.update(task, completed=done, total=total, description=f"{label}: {job}")
+        yield cb
+        prog.update(task, completed=prog.tasks[0].total or 0, description=f"{label}: done")
+
+
+def _summary_table(result, title: str):
+    from rich.table import Table
+
+    t = Table(title=title, title_justify="left")
+    for c in ("metric", "mean", "std", "median", "p95", "max", "n"):
+        t.add_column(c, justify="right" if c != "metric" else "left")
+    for m, s in result.summary.items():
+        t.add_row(m, *(f"{v:.3f}" for v in (s.mean, s.std, s.median, s.p95, s.max)), str(s.n))
+    return t
+
+
+def _add_threads(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch threads for training (default: torch's setting; 1 is reproducible bit for bit)")
+
+
+# ----------------------------------------------------------------------------- dataset
+
+
+def configure_dataset(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("captures", nargs="+", metavar="CAPTURE",
+                        help="capture files (Nexus CSV, C3D, sensor log); 'markers.csv,devices.csv' merges a "
+                             "Nexus pair. Captures whose metadata says sequence=test go to the test split")
+    parser.add_argument("--robot", required=True, help="joint | membrane (or a robot TOML)")
+    parser.add_argument("--grid", default="5x5", help="Bezier control grid of the membrane (default 5x5)")
+    parser.add_argument("--window", type=int, default=10, help="sensor samples per frame (default 10)")
+    parser.add_argument("--test", nargs="+", default=[], metavar="CAPTURE", help="further captures for the test split")
+    parser.add_argument("--val-fraction", type=float, default=0.2,
+                        help="fraction of the non-test episodes for validation (default 0.2)")
+    parser.add_argument("--blocks", type=int, default=10,
+                        help="time blocks a single non-test capture is cut into (default 10)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the train/validation split")
+    parser.add_argument("--out", required=True, help="HDF5 dataset to write")
+    parser.add_argument("--json", action="store_true", help="print the per-episode report as JSON")
+
+
+def run_dataset(args: argparse.Namespace) -> int:
+    from softsense.capture.dataset import write_dataset
+    from softsense.learn.data import build_dataset
+
+    caps = _read_captures(args.captures)
+    test = _read_captures(args.test)
+    info, eps, report = build_dataset(caps, robot=args.robot, grid=args.grid, window=args.window, test=test,
+                                      val_fraction=args.val_fraction, seed=args.seed, blocks=args.blocks)
+    write_dataset(args.out, info, eps)
+    if args.json:
+        sys.stdout.write(json.dumps(report.to_dict(), indent=1) + "\n")
+    else:
+        for line in report.lines():
+            print(line)
+        print(f"wrote {args.out}: {info.robot}, {info.target_type}"
+              + (f" {info.grid[0]}x{info.grid[1]}" if info.target_type == "bezier" else "")
+              + f", {len(info.channels)} channels x {info.window} samples")
+    return 0
+
+
+# ----------------------------------------------------------------------------- train
+
+
+def configure_train(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("data", metavar="DATA.h5", help="dataset written by 'softsense dataset'")
+    parser.add_argument("--model", required=True, choices=MODEL_CHOICES, help="model type")
+    parser.add_argument("--out", required=True, metavar="MODEL_DIR", help="model directory to write")
+    parser.add_argument("--epochs", type=int, default=None, help="max epochs (torch models; default theirs)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--resume", action="store_true",
+                        help="continue an interrupted run from its checkpoint (MODEL_DIR.checkpoint)")
+    parser.add_argument("--max-train", type=int, default=None, help="use at most N training frames (evenly spaced)")
+    parser.add_argument("--channels", default=None, help="comma-separated channel subset, e.g. LDR01,LDR04")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    _add_threads(parser)
+
+
+def _metrics_of(results) -> dict[str, Any]:
+    return {r.split: {m: {"mean": s.mean, "std": s.std, "median": s.median, "p95": s.p95}
+                      for m, s in r.summary.items()} for r in results}
+
+
+def run_train(args: argparse.Namespace) -> int:
+    from softsense.learn.data import as_dataset, split_arrays
+    from softsense.learn.evaluate import evaluate_model
+    from softsense.learn.modeldir import save_model
+    from softsense.learn.studies import fit_on_dataset
+
+    ds = as_dataset(args.data)
+    channels = None if not args.channels else tuple(c.strip() for c in args.channels.split(",") if c.strip())
+    out = Path(args.out)
+    ckpt = out.parent / f"{out.name}.checkpoint"
+    with _fit_progress(f"train {args.model}", not args.no_progress) as cb:
+        tm = fit_on_dataset(ds, args.model, epochs=args.epochs, seed=args.seed, channels=channels,
+                            max_train=args.max_train, progress=cb, checkpoint_dir=ckpt, resume=args.resume,
+                            num_threads=args.threads)
+    results = [evaluate_model(tm, ds, s) for s in ("val", "test") if split_arrays(ds, s).x.shape[0]]
+    info = dict(tm.info)
+    info["metrics"] = _metrics_of(results)
+    info["tool"] = "softsense train"
+    save_model(tm.estimator, out, info=info)
+    shutil.rmtree(ckpt, ignore_errors=True)
+    con = _console(stderr=False)
+    for r in results:
+        con.print(_summary_table(r, f"{args.model} on the {r.split} split ({r.n_frames} frames)"))
+    print(f"wrote {out}")
+    return 0
+
+
+# ----------------------------------------------------------------------------- evaluate
+
+
+def configure_evaluate(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("model", metavar="MODEL_DIR")
+    parser.add_argument("data", metavar="DATA.h5")
+    parser.add_argument("--split", default="test", choices=("train", "val", "test"))
+    parser.add_argument("--json", action="store_true", help="print the summary as JSON")
+    parser.add_argument("--out", default=None, metavar="RESULT.json",
+                        help="write the result for 'softsense report': RESULT.json (summaries) + RESULT.npz (per-frame errors, predictions)")
+    parser.add_argument("--max-frames", type=int, default=None, help="evaluate at most N frames (evenly spaced)")
+
+
+def run_evaluate(args: argparse.Namespace) -> int:
+    from softsense.learn.evaluate import evaluate_model, save_result
+
+    r = evaluate_model(args.model, args.data, args.split, max_frames=args.max_frames)
+    if args.out:
+        save_result(r, args.out)
+    if args.json:
+        sys.stdout.write(json.dumps(r.to_dict(arrays=False), indent=1) + "\n")
+    else:
+        _console(stderr=False).print(_summary_table(r, f"{r.label} ({r.robot}) on the {r.split} split, "
+                                                       f"{r.n_frames} frames"))
+        if args.out:
+            print(f"wrote {args.out}")
+    return 0
+
+
+# ----------------------------------------------------------------------------- report
+
+
+def configure_report(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("results", nargs="+", metavar="RESULT", help="result JSON files ('softsense evaluate --out')")
+    parser.add_argument("--out", required=True, metavar="DIR", help="output folder (report.md + PNGs)")
+    parser.add_argument("--title", default="softsense evaluation report")
+
+
+def run_report(args: argparse.Namespace) -> int:
+    from softsense.learn.report import write_report
+
+    md = write_report(args.results, args.out, title=args.title, config={"results": list(args.results)})
+    print(f"wrote {md}")
+    return 0
+
+
+# ----------------------------------------------------------------------------- study
+
+
+def _study_common(p: argparse.ArgumentParser, *, model_default: str | None = "fnn") -> None:
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder (study.json, study.md, plot)")
+    p.add_argument("--epochs", type=int, default=30, help="max epochs of torch models (default 30)")
+    p.add_argument("--max-train", type=int, default=20000,
+                   help="at most N training frames per model, evenly spaced (default 20000; 0 = all)")
+    p.add_argument("--seed", type=int, default=0)
+    if model_default is not None:
+        p.add_argument("--model", default=model_default, choices=MODEL_CHOICES,
+                       help=f"model type (default {model_default})")
+    _add_threads(p)
+
+
+def configure_study(parser: argparse.ArgumentParser) -> None:
+    sub = parser.add_subparsers(dest="study", metavar="NAME", required=True)
+    p = sub.add_parser("models", help="all four models of the paper on each dataset")
+    p.add_argument("data", nargs="+", metavar="DATA.h5", help="datasets (e.g. one joint, one membrane)")
+    p.add_argument("--models", nargs="+", default=["lstm", "fnn", "svr", "mvlr"], choices=MODEL_CHOICES)
+    p.add_argument("--svr-max-samples", type=int, default=2000,
+                   help="training samples of the exact SVR (cost ~ samples^2 per output; default 2000)")
+    _study_common(p, model_default=None)
+    p = sub.add_parser("ldrs", help="error vs number of LDRs (channel subsets of the same datasets)")
+    p.add_argument("data", nargs="+", metavar="DATA.h5")
+    _study_common(p)
+    p = sub.add_parser("grid", help="membrane Bezier resolution: fitting vs prediction error")
+    p.add_argument("inputs", nargs="+", metavar="CAPTURE",
+                   help="membrane captures (a dataset per grid is built from them), or one dataset per grid")
+    p.add_argument("--test", nargs="+", default=[], metavar="CAPTURE", help="further test captures")
+    p.add_argument("--grids", nargs="+", default=["4x4", "5x5", "6x6"])
+    p.add_argument("--window", type=int, default=10)
+    p.add_argument("--val-fraction", type=float, default=0.2)
+    _study_common(p)
+    p = sub.add_parser("transfer", help="sim-to-real: test error vs amount of real data, scratch vs fine-tuned")
+    p.add_argument("--sim-data", metavar="DATA.h5", help="dataset of the simulated robot")
+    p.add_argument("--real-data", metavar="DATA.h5", help="dataset of the 'real' robot (train + test splits)")
+    p.add_argument("--simulate", action="store_true",
+                   help="generate both with softsense.synth: a nominal robot and a shifted 'real' one")
+    p.add_argument("--robot", default="joint", help="robot for --simulate (joint | membrane)")
+    p.add_argument("--episodes", type=int, default=4, help="--simulate: training episodes per robot (default 4)")
+    p.add_argument("--duration", type=float, default=20.0, help="--simulate: seconds per episode (default 20)")
+    p.add_argument("--fractions", nargs="+", type=float, default=[0.01, 0.05, 0.2, 1.0])
+    p.add_argument("--strategies", nargs="+", default=["adapter", "heads", "full"],
+                   choices=("full", "heads", "adapter"))
+    p.add_argument("--finetune-epochs", type=int, default=30)
+    _study_common(p)
+
+
+def run_study(args: argparse.Namespace) -> int:
+    from softsense.capture.dataset import is_dataset
+    from softsense.learn import studies
+
+    max_train = None if not args.max_train else int(args.max_train)
+    common = dict(epochs=args.epochs, max_train=max_train, seed=args.seed, num_threads=args.threads)
+    with _study_progress(f"study {args.study}") as cb:
+        if args.study == "models":
+            st = studies.study_models(args.data, models=args.models, svr_max_samples=args.svr_max_samples,
+                                      progress=cb, **common)
+        elif args.study == "ldrs":
+            st = studies.study_ldrs(args.data, model_type=args.model, progress=cb, **common)
+        elif args.study == "grid":
+            if all(is_dataset(p) for p in args.inputs):
+                source: list = list(args.inputs)
+            else:
+                source = _read_captures(args.inputs)
+            st = studies.study_grid(source, grids=args.grids, test=_read_captures(args.test), model_type=args.model,
+                                    window=args.window, val_fraction=args.val_fraction, progress=cb, **common)
+        elif args.study == "transfer":
+            if args.simulate:
+                if args.sim_data or args.real_data:
+                    raise ConfigError("give either --simulate or --sim-data/--real-data")
+                sim, real = studies.simulated_transfer_datasets(args.robot, episodes=args.episodes,
+                                                                duration_s=args.duration, seed=args.seed)
+            elif args.sim_data and args.real_data:
+                sim, real = args.sim_data, args.real_data
+            else:
+                raise ConfigError("give --sim-data and --real-data (or --simulate)")
+            st = studies.study_transfer(sim, real, fractions=args.fractions,
+                                        model_type=args.model, strategies=args.strategies,
+                                        finetune_epochs=args.finetune_epochs, progress=cb, **common)
+        else:  # pragma: no cover - argparse restricts the choices
+            raise ConfigError(f"unknown study {args.study!r}")
+    md = studies.write_study(st, args.out)
+    from softsense.learn.report import markdown_table
+
+    print(markdown_table(st.columns, [[r.get(c) for c in st.columns] for r in st.rows]))
+    print(f"wrote {md}")
+    return 0
+
+
+# ----------------------------------------------------------------------------- finetune
+
+
+def configure_finetune(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("model", metavar="MODEL_DIR", help="pre-trained torch model (lstm or fnn)")
+    parser.add_argument("captures", nargs="+", metavar="CAPTURE",
+                        help="'real' captures (or one HDF5 dataset built with the model's layout)")
+    parser.add_argument("--test", nargs="+", default=[], metavar="CAPTURE", help="captures for the test split")
+    parser.add_argument("--fraction", type=float, default=1.0,
+                        help="use this fraction of the training frames (a prefix of each episode; default 1)")
+    parser.add_argument("--strategy", default="adapter", choices=("full", "heads", "adapter"))
+    parser.add_argument("--epochs", type=int, default=30)
+    parser.add_argument("--lr", type=float, default=None, help="learning rate (default per strategy)")
+    parser.add_argument("--val-fraction", type=float, default=0.2)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", required=True, metavar="DIR", help="model directory to write")
+    parser.add_argument("--no-progress", action="store_true")
+
+
+def run_finetune(args: argparse.Namespace) -> int:
+    from softsense.capture.dataset import Dataset, is_dataset, read_dataset
+    from softsense.learn.data import as_model, build_dataset, check_model_dataset, split_arrays
+    from softsense.learn.evaluate import evaluate_model
+    from softsense.learn.finetune import finetune, fraction_indices
+    from softsense.learn.modeldir import save_model
+
+    est, minfo = as_model(args.model)
+    if minfo.get("model_type") not in ("lstm", "fnn"):
+        raise ConfigError(f"{args.model}: fine-tuning needs a torch model (lstm or fnn), "
+                          f"not {minfo.get('model_type')!r}")
+    if len(args.captures) == 1 and is_dataset(args.captures[0]):
+        if args.test:
+            raise ConfigError("--test goes with captures, not with a dataset (its test split is used)")
+        ds = read_dataset(args.captures[0])
+    else:
+        grid = tuple(minfo.get("grid") or (0, 0))
+        info, eps, report = build_dataset(_read_captures(args.captures), robot=minfo["robot"],
+                                          grid=grid if minfo.get("target_type") == "bezier" else (5, 5),
+                                          window=int(minfo["window"]), test=_read_captures(args.test),
+                                          val_fraction=args.val_fraction, seed=args.seed)
+        ds = Dataset(info, tuple(eps), "<captures>")
+        for line in report.lines():
+            log.info(line)
+    check_model_dataset(est, minfo, ds.info, tuple(ds.info.channels))
+    tr, va = split_arrays(ds, "train"), split_arrays(ds, "val")
+    if tr.x.shape[0] == 0:
+        raise ConfigError("the fine-tuning captures give no training frames (all are test captures?)")
+    idx = fraction_indices(tr.episode, args.fraction)
+    vidx = fraction_indices(va.episode, args.fraction) if va.x.shape[0] else None
+    has_test = split_arrays(ds, "test").x.shape[0] > 0
+    before = evaluate_model((est, minfo), ds, "test") if has_test else None
+    with _fit_progress(f"finetune ({args.strategy})", not args.no_progress) as cb:
+        ft, summ = finetune(est, tr.x[idx], tr.y[idx], strategy=args.strategy, epochs=args.epochs, lr=args.lr,
+                            seed=args.seed, X_val=None if vidx is None else va.x[vidx],
+                            Y_val=None if vidx is None else va.y[vidx], progress=cb)
+    keep = ("robot", "channels", "channel_units", "sensor_rate", "marker_rate", "window", "target_type", "grid",
+            "target_names", "layout_id")
+    info = {k: minfo[k] for k in keep if k in minfo}
+    ft_info = {**minfo, "input_norm": {"mean": ft.input_mean_.tolist(), "std": ft.input_std_.tolist()}}
+    results = [evaluate_model((ft, ft_info), ds, s) for s in ("val", "test") if split_arrays(ds, s).x.shape[0]]
+    info.update({
+        "tool": "softsense finetune",
+        "config": {"pretrained": str(args.model), "captures": list(args.captures), "test": list(args.test),
+                   "fraction": args.fraction, "strategy": args.strategy, "epochs": args.epochs, "lr": summ.lr,
+                   "seed": args.seed, "val_fraction": args.val_fraction},
+        "training": {"finetune_of": str(args.model), "n_finetune_frames": int(idx.size)},
+        "metrics": {**_metrics_of(results), **({"test_before_finetune": _metrics_of([before])["test"]}
+                                               if before is not None else {})},
+        "provenance": {"pretrained_model": str(args.model), "pretrained_provenance": minfo.get("provenance")},
+    })
+    save_model(ft, args.out, info=info)
+    con = _console(stderr=False)
+    if before is not None:
+        con.print(_summary_table(before, f"pre-trained model on the test split ({before.n_frames} frames)"))
+    for r in results:
+        con.print(_summary_table(r, f"fine-tuned ({args.strategy}, {idx.size} frames) on the {r.split} split"))
+    print(f"wrote {args.out}")
+    return 0

@@ -1,0 +1,389 @@
+"""Evaluation reports: Markdown + PNG figures (matplotlib, no display needed).
+
+:func:`write_report` takes :class:`~softsense.learn.evaluate.EvaluationResult` objects (or
+result JSON files written by ``softsense evaluate --out``) and writes into one folder:
+
+* ``report.md``: provenance (softsense version, config, seed, inputs), a summary table
+  (mean, std, median, p95 of every metric per model and robot) and every figure;
+* ``report.json``: the same table, machine readable, with the provenance record;
+* ``comparison.png``: mean error per metric per model, both robots (the paper's bar chart);
+* ``hist_<robot>.png``: error histograms of the best model per robot;
+* ``timeseries_<robot>.png``: predicted vs captured shape over one test episode (joint:
+  yaw/pitch/roll and T components; membrane: heights of a few control points);
+* ``membrane_error_map.png``: per-marker mean surface error on the marker grid.
+
+Figures are drawn with :class:`matplotlib.figure.Figure` directly (no pyplot state, no GUI
+backend). The folder is assembled in a temporary sibling and moved into place, so a failure
+leaves no half-written report.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import os
+import shutil
+import tempfile
+from collections.abc import Iterator, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from softsense.errors import ConfigError
+from softsense.provenance import provenance, to_json
+from softsense.shape.metrics import matrix_to_euler_zyx, project_to_so3
+
+__all__ = [
+    "write_report",
+    "atomic_dir",
+    "markdown_table",
+    "best_result",
+    "fig_comparison",
+    "fig_histograms",
+    "fig_timeseries",
+    "fig_membrane_map",
+    "save_figure",
+    "json_text",
+    "METRIC_LABELS",
+]
+
+log = logging.getLogger(__name__)
+
+METRIC_LABELS = {
+    "yaw_deg": "yaw error (deg)",
+    "pitch_deg": "pitch error (deg)",
+    "roll_deg": "roll error (deg)",
+    "geodesic_deg": "rotation angle error (deg)",
+    "translation_mm": "translation error (mm)",
+    "surface_mm": "marker-to-surface distance (mm)",
+    "fit_mm": "fitting error of the captured targets (mm)",
+}
+
+
+# ----------------------------------------------------------------------------- file helpers
+
+
+@contextlib.contextmanager
+def atomic_dir(path: str | Path) -> Iterator[Path]:
+    """Yield a temporary folder beside ``path``; move its files into ``path`` on success.
+
+    Files already in ``path`` that the new output does not replace are kept. On an exception
+    the temporary folder is removed and ``path`` is untouched.
+    """
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise ConfigError(f"{path} exists and is not a folder")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent))
+    try:
+        yield tmp
+        if not path.exists():
+            os.replace(tmp, path)
+        else:
+            for p in sorted(tmp.rglob("*")):
+                rel = p.relative_to(tmp)
+                dst = path / rel
+                if p.is_dir():
+                    dst.mkdir(parents=True, exist_ok=True)
+                else:
+                    dst.parent.mkdir(parents=True, exist_ok=True)
+                    os.replace(p, dst)
+            shutil.rmtree(tmp, ignore_errors=True)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def json_text(obj: Any) -> str:
+    """Indented JSON of ``obj`` (numpy allowed); NaN/inf become null."""
+    from softsense.learn.evaluate import _jsonable
+
+    return json.dumps(_jsonable(json.loads(to_json(obj))), indent=1, sort_keys=True)
+
+
+def save_figure(fig, path: str | Path) -> Path:
+    """Save a matplotlib Figure as PNG (dpi 120)."""
+    path = Path(path)
+    fig.savefig(path, format="png", dpi=120, bbox_inches="tight")
+    return path
+
+
+def _figure(w: float, h: float):
+    from matplotlib.figure import Figure
+
+    return Figure(figsize=(w, h), layout="constrained")
+
+
+def markdown_table(headers: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
+    """A GitHub Markdown table; floats with 3 significant decimals, None/NaN as an en dash."""
+    def cell(v: Any) -> str:
+        if v is None:
+            return "–"
+        if isinstance(v, (float, np.floating)):
+            return "–" if not np.isfinite(v) else f"{float(v):.3f}"
+        return str(v).replace("|", "\\|")
+    out = ["| " + " | ".join(headers) + " |", "|" + "|".join("---" for _ in headers) + "|"]
+    out += ["| " + " | ".join(cell(v) for v in r) + " |" for r in rows]
+    return "\n".join(out)
+
+
+# ----------------------------------------------------------------------------- selection
+
+
+def _key_metric(target_type: str) -> str:
+    return "geodesic_deg" if target_type == "rigid" else "surface_mm"
+
+
+def best_result(results: Sequence[Any], robot: str):
+    """The result of ``robot`` with the smallest mean key metric (joint: geodesic rotation
+    error; membrane: marker-to-surface distance), or None."""
+    cands = [r for r in results if r.robot == robot]
+    if not cands:
+        return None
+    return min(cands, key=lambda r: (r.summary[_key_metric(r.target_type)].mean
+                                     if np.isfinite(r.summary[_key_metric(r.target_type)].mean) else np.inf))
+
+
+# ----------------------------------------------------------------------------- figures
+
+
+def fig_comparison(results: Sequence[Any], title: str = "Mean prediction error per model"):
+    """Bar chart of mean errors: joint yaw/pitch/roll (deg) and translation (mm); membrane surface (mm).
+
+    Bars are grouped per metric, one colour per model label; std as error bars.
+    """
+    joint = [r for r in results if r.target_type == "rigid"]
+    memb = [r for r in results if r.target_type == "bezier"]
+    panels = []
+    if joint:
+        panels.append(("continuum joint: rotation", joint, ("yaw_deg", "pitch_deg", "roll_deg"), "mean error (deg)"))
+        panels.append(("continuum joint: translation", joint, ("translation_mm",), "mean error (mm)"))
+    if memb:
+        panels.append(("deformable membrane: surface", memb, ("surface_mm",), "mean distance (mm)"))
+    if not panels:
+        raise ConfigError("no results to compare")
+    fig = _figure(4.0 * len(panels), 3.6)
+    axes = fig.subplots(1, len(panels), squeeze=False)[0]
+    cmap = {lab: f"C{i}" for i, lab in enumerate(dict.fromkeys(r.label for r in results))}
+    for ax, (name, rs, metrics, ylabel) in zip(axes, panels):
+        n = len(rs)
+        width = 0.8 / n
+        for j, r in enumerate(rs):
+            xs = np.arange(len(metrics)) + (j - (n - 1) / 2) * width
+            means = [r.summary[m].mean for m in metrics]
+            stds = [r.summary[m].std for m in metrics]
+            bars = ax.bar(xs, means, width, yerr=stds, capsize=2, color=cmap[r.label], label=r.label,
+                          error_kw={"elinewidth": 0.6, "alpha": 0.6})
+            for b, v in zip(bars, means):
+                if np.isfinite(v):
+                    ax.annotate(f"{v:.2f}", (b.get_x() + b.get_width() / 2, v), ha="center", va="bottom",
+                                fontsize=7, xytext=(0, 1), textcoords="offset points")
+        ax.set_xticks(np.arange(len(metrics)), [m.split("_")[0] for m in metrics])
+        ax.set_ylabel(ylabel)
+        ax.set_title(name, fontsize=10)
+        ax.set_ylim(bottom=0)
+        ax.legend(fontsize=7)
+    fig.suptitle(title, fontsize=11)
+    return fig
+
+
+def fig_histograms(result: Any, bins: int = 50):
+    """Error histograms of one result (joint: rotation angles and translation; membrane:
+    surface distance with the fitting error for reference)."""
+    if result.target_type == "rigid":
+        fig = _figure(9, 3.4)
+        a, b = fig.subplots(1, 2)
+        hi = max(np.nanpercentile(result.errors[m], 99) for m in ("yaw_deg", "pitch_deg", "roll_deg"))
+        edges = np.linspace(0, max(hi, 1e-6), bins + 1)
+        for m in ("yaw_deg", "pitch_deg", "roll_deg"):
+            e = result.errors[m]
+            a.hist(e[np.isfinite(e)], bins=edges, histtype="step", lw=1.4,
+                   label=f"{m.split('_')[0]} (mean {result.summary[m].mean:.2f})")
+        a.set_xlabel("rotation error (deg)")
+        a.set_ylabel("frames")
+        a.legend(fontsize=8)
+        e = result.errors["translation_mm"]
+        b.hist(e[np.isfinite(e)], bins=bins, color="C3", alpha=0.8)
+        b.set_xlabel("translation error (mm)")
+        b.set_title(f"mean {result.summary['translation_mm'].mean:.2f} mm", fontsize=9)
+    else:
+        fig = _figure(5.5, 3.4)
+        a = fig.subplots()
+        e = result.errors["surface_mm"]
+        f = result.errors.get("fit_mm")
+        hi = np.nanpercentile(e, 99.5)
+        edges = np.linspace(0, max(hi, 1e-6), bins + 1)
+        a.hist(e[np.isfinite(e)], bins=edges, alpha=0.8,
+               label=f"prediction (mean {result.summary['surface_mm'].mean:.2f} mm)")
+        if f is not None:
+            a.hist(f[np.isfinite(f)], bins=edges, histtype="step", color="k",
+                   label=f"fit of captured markers (mean {result.summary['fit_mm'].mean:.2f} mm)")
+        a.set_xlabel("marker-to-surface distance (mm)")
+        a.set_ylabel("marker samples")
+        a.legend(fontsize=8)
+    fig.suptitle(f"{result.robot}: error distribution, {result.label}, {result.split} split", fontsize=10)
+    return fig
+
+
+def _episode_slice(result: Any, episode: str | None) -> tuple[np.ndarray, str]:
+    eps = list(dict.fromkeys(result.episode.tolist()))
+    if not eps:
+        raise ConfigError("the result has no frames")
+    ep = eps[0] if episode is None else episode
+    if ep not in eps:
+        raise ConfigError(f"episode {ep!r} not in the result (has {eps[:5]} ...)")
+    return np.flatnonzero(result.episode == ep), ep
+
+
+def fig_timeseries(result: Any, episode: str | None = None, n_points: int = 4):
+    """Predicted vs captured shape over one episode (the first by default).
+
+    joint: yaw, pitch, roll (deg, predicted R projected onto SO(3)) and Tx, Ty, Tz (mm);
+    membrane: the z coordinate (mm) of ``n_points`` interior control points.
+    """
+    idx, ep = _episode_slice(result, episode)
+    t = result.t[idx] - result.t[idx][0]
+    yp, yt = result.y_pred[idx], result.y_true[idx]
+    if result.target_type == "rigid":
+        fig = _figure(10, 5.5)
+        axes = fig.subplots(2, 3, sharex=True)
+        ap = np.rad2deg(matrix_to_euler_zyx(project_to_so3(yp[:, :9].reshape(-1, 3, 3))))
+        at = np.rad2deg(matrix_to_euler_zyx(yt[:, :9].reshape(-1, 3, 3)))
+        for k, name in enumerate(("yaw", "pitch", "roll")):
+            ax = axes[0, k]
+            ax.plot(t, at[:, k], color="C3", lw=1.2, label="captured")
+            ax.plot(t, ap[:, k], color="0.35", lw=0.9, label="predicted")
+            ax.set_title(f"{name} (deg)", fontsize=9)
+        for k, name in enumerate(("Tx", "Ty", "Tz")):
+            ax = axes[1, k]
+            ax.plot(t, 1e3 * yt[:, 9 + k], color="C3", lw=1.2, label="captured")
+            ax.plot(t, 1e3 * yp[:, 9 + k], color="0.35", lw=0.9, label="predicted")
+            ax.set_title(f"{name} (mm)", fontsize=9)
+            ax.set_xlabel("time (s)")
+        axes[0, 0].legend(fontsize=8)
+    else:
+        a, b = result.grid
+        inner = [(i, j) for i in range(1, a - 1) for j in range(1, b - 1)] or [(i, j) for i in range(a) for j in range(b)]
+        pick = [inner[k] for k in np.unique(np.linspace(0, len(inner) - 1, n_points).round().astype(int))]
+        fig = _figure(10, 2.6 * ((len(pick) + 1) // 2))
+        axes = np.atleast_1d(fig.subplots((len(pick) + 1) // 2, 2, sharex=True, squeeze=False)).ravel()
+        for ax, (i, j) in zip(axes, pick):
+            col = (i * b + j) * 3 + 2
+            ax.plot(t, 1e3 * yt[:, col], color="C3", lw=1.2, label="captured (fitted)")
+            ax.plot(t, 1e3 * yp[:, col], color="0.35", lw=0.9, label="predicted")
+            ax.set_title(f"control point c[{i},{j}] height z (mm)", fontsize=9)
+        for ax in axes[-2:]:
+            ax.set_xlabel("time (s)")
+        axes[0].legend(fontsize=8)
+    fig.suptitle(f"{result.robot}: predicted vs captured, {result.label}, episode {ep}", fontsize=10)
+    return fig
+
+
+def fig_membrane_map(result: Any):
+    """Per-marker mean surface error (mm), drawn at the markers' (u, v) on the patch."""
+    if result.target_type != "bezier" or result.uv is None:
+        raise ConfigError("the membrane error map needs a Bezier result with marker (u, v)")
+    e = np.nanmean(result.errors["surface_mm"], axis=0)
+    uv = result.uv
+    fig = _figure(5.2, 4.4)
+    ax = fig.subplots()
+    us, vs = np.unique(uv[:, 0].round(9)), np.unique(uv[:, 1].round(9))
+    if us.size * vs.size == uv.shape[0]:
+        img = np.full((vs.size, us.size), np.nan)
+        iu = np.searchsorted(us, uv[:, 0].round(9))
+        iv = np.searchsorted(vs, uv[:, 1].round(9))
+        img[iv, iu] = e
+        du = (us[1] - us[0]) / 2 if us.size > 1 else 0.5
+        dv = (vs[1] - vs[0]) / 2 if vs.size > 1 else 0.5
+        im = ax.imshow(img, origin="lower", cmap="viridis",
+                       extent=(us[0] - du, us[-1] + du, vs[0] - dv, vs[-1] + dv))
+        for k in range(uv.shape[0]):
+            ax.text(uv[k, 0], uv[k, 1], f"{e[k]:.1f}", ha="center", va="center", fontsize=6, color="w")
+    else:
+        im = ax.scatter(uv[:, 0], uv[:, 1], c=e, s=200, marker="s", cmap="viridis")
+    fig.colorbar(im, ax=ax, label="mean marker-to-surface distance (mm)")
+    ax.set_xlabel("u (robot x)")
+    ax.set_ylabel("v (robot y)")
+    ax.set_title(f"membrane error map, {result.label}, {result.split} split", fontsize=10)
+    return fig
+
+
+# ----------------------------------------------------------------------------- report
+
+
+def _summary_rows(results: Sequence[Any]) -> tuple[list[str], list[list[Any]]]:
+    headers = ["robot", "model", "split", "frames", "metric", "mean", "std", "median", "p95"]
+    rows = []
+    for r in results:
+        for m, s in r.summary.items():
+            rows.append([r.robot, r.label, r.split, r.n_frames, m, s.mean, s.std, s.median, s.p95])
+    return headers, rows
+
+
+def _as_results(results: Sequence[Any]) -> list[Any]:
+    from softsense.learn.evaluate import load_result
+
+    out = []
+    for r in results:
+        out.append(load_result(r) if isinstance(r, (str, Path)) else r)
+    if not out:
+        raise ConfigError("no evaluation results given")
+    return out
+
+
+def write_report(results: Sequence[Any], out_dir: str | Path, *, title: str = "softsense evaluation report",
+                 config: Mapping[str, Any] | None = None, seed: int | None = None,
+                 notes: Sequence[str] = (), tool: str = "softsense report") -> Path:
+    """Write the Markdown report with its figures into ``out_dir``; returns the report.md path.
+
+    Parameters
+    ----------
+    results : EvaluationResult objects or paths of result JSON files
+    out_dir : output folder (created; existing files of the same names are replaced)
+    title : the report's heading
+    config, seed : recorded in the provenance section (with the softsense version)
+    notes : extra paragraphs (Markdown) after the summary
+    tool : the command recorded in the provenance
+    """
+    res = _as_results(results)
+    out_dir = Path(out_dir)
+    prov = provenance(tool=tool, config=dict(config or {}), seed=seed,
+                      inputs=[{"model": r.info.get("model"), "dataset": r.info.get("dataset"),
+                               "model_type": r.model_type, "robot": r.robot, "split": r.split} for r in res])
+    headers, rows = _summary_rows(res)
+    figs: list[tuple[str, str]] = []
+    with atomic_dir(out_dir) as tmp:
+        save_figure(fig_comparison(res), tmp / "comparison.png")
+        figs.append(("Model comparison: mean error per metric", "comparison.png"))
+        for robot in dict.fromkeys(r.robot for r in res):
+            best = best_result(res, robot)
+            save_figure(fig_histograms(best), tmp / f"hist_{robot}.png")
+            figs.append((f"{robot}: error histograms ({best.label})", f"hist_{robot}.png"))
+            save_figure(fig_timeseries(best), tmp / f"timeseries_{robot}.png")
+            figs.append((f"{robot}: predicted vs captured over a {best.split} episode ({best.label})",
+                         f"timeseries_{robot}.png"))
+            if best.target_type == "bezier" and best.uv is not None:
+                save_figure(fig_membrane_map(best), tmp / "membrane_error_map.png")
+                figs.append((f"membrane: per-marker mean error ({best.label})", "membrane_error_map.png"))
+        md = [f"# {title}", "",
+              f"softsense {prov['softsense_version']}, created {prov['created_utc']}, seed {seed}.", "",
+              "Errors (paper's metrics): joint rotation as |difference| of intrinsic z-y'-x'' angles "
+              "(yaw, pitch, roll) after projecting the predicted 3x3 block onto SO(3), plus the geodesic "
+              "angle; translation as the length of the error vector; membrane as the distance of each "
+              "captured marker to its (u, v) point on the predicted surface. `fit_mm` is the fitting error "
+              "of the captured targets themselves (a floor for any prediction).", "",
+              "## Summary", "", markdown_table(headers, rows), ""]
+        for n in notes:
+            md += [n, ""]
+        md += ["## Figures", ""]
+        for caption, name in figs:
+            md += [f"### {caption}", "", f"![{caption}]({name})", ""]
+        md += ["## Provenance", "", "```json", json.dumps(json.loads(to_json(prov)), indent=1, sort_keys=True),
+               "```", ""]
+        (tmp / "report.md").write_text("\n".join(md), encoding="utf-8")
+        table = {"provenance": prov, "results": [r.to_dict(arrays=False) for r in res],
+                 "figures": [n for _, n in figs]}
+        (tmp / "report.json").write_text(json_text(table), encoding="utf-8")
+    return out_dir / "report.md"

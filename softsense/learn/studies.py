@@ -1,0 +1,548 @@
+"""Design studies of the paper, and the training helper they share.
+
+Each study trains models on datasets, evaluates them on the test split with the paper's
+metrics (:mod:`softsense.learn.evaluate`) and returns a :class:`StudyResult` (table rows +
+the evaluation results); :func:`write_study` writes ``study.json``, ``study.md`` and a plot
+into a folder.
+
+``models``    all four models of the paper (LSTM, FNN, SVR, MVLR) on each dataset (both robots).
+``ldrs``      number of LDRs, by selecting channel columns of the same datasets (no new
+              simulation). membrane: 1, 2, 3 LDRs per module (module k = LDR(3k-2)..LDR(3k));
+              joint: 1 LDR in one bellows, 4 in one bellows, 4 in all three (bellows k =
+              LDR(4k-3)..LDR(4k)).
+``grid``      Bezier control-point resolution (4x4, 5x5, 6x6) of the membrane: fitting error of
+              the captured targets and prediction error side by side, from datasets built from
+              the same captures.
+``transfer``  sim-to-real: test error on the "real" robot against the amount of real training
+              data, for a model trained from scratch on the real data and for the model
+              pre-trained on simulation and fine-tuned (:mod:`softsense.learn.finetune`).
+
+Defaults are sized for a 2-core machine (tens of epochs, at most 20 000 training frames per
+model, SVR on at most 5 000 samples); ``epochs`` and ``max_train`` trade time for accuracy.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from softsense.capture.dataset import Dataset
+from softsense.errors import ConfigError, LayoutMismatchError
+from softsense.learn.data import (as_dataset, build_dataset, ldr_subsets, parse_grid, select_channels,
+                                  split_arrays, thin_indices)
+from softsense.learn.evaluate import HEADLINE, EvaluationResult, evaluate_model
+from softsense.provenance import provenance
+
+__all__ = [
+    "PAPER_MODELS",
+    "STUDIES",
+    "TrainedModel",
+    "StudyResult",
+    "fit_on_dataset",
+    "model_save_info",
+    "study_models",
+    "study_ldrs",
+    "study_grid",
+    "study_transfer",
+    "simulated_transfer_datasets",
+    "REALITY_GAP",
+    "write_study",
+]
+
+log = logging.getLogger(__name__)
+
+PAPER_MODELS = ("lstm", "fnn", "svr", "mvlr")
+STUDIES = ("models", "ldrs", "grid", "transfer")
+TORCH_MODELS = ("lstm", "fnn")
+
+#: callback(label of the job about to run, jobs done, jobs in total)
+StudyProgress = Callable[[str, int, int], None]
+
+
+class TrainedModel(NamedTuple):
+    """A fitted estimator and the layout/bookkeeping ``info`` that
+    :func:`softsense.learn.modeldir.save_model` needs (also accepted by ``evaluate_model``)."""
+
+    estimator: Any
+    info: dict[str, Any]
+
+
+class StudyResult(NamedTuple):
+    """Outcome of a study.
+
+    name : models | ldrs | grid | transfer; columns : table column names; rows : one dict per
+    table row (JSON-ready; errors in mm / degrees); results : the EvaluationResult behind each
+    evaluated configuration (``None`` entries for rows without one); config : parameters
+    (recorded with seed and version); notes : remarks for the Markdown
+    """
+
+    name: str
+    columns: list[str]
+    rows: list[dict[str, Any]]
+    results: list[EvaluationResult | None]
+    config: dict[str, Any]
+    notes: list[str]
+
+
+# ----------------------------------------------------------------------------- training
+
+
+def _model_params(model_type: str, epochs: int | None, seed: int, params: Mapping[str, Any] | None,
+                  num_threads: int | None) -> dict[str, Any]:
+    from softsense.learn.models import model_class
+
+    allowed = set(model_class(model_type)._param_names())
+    p: dict[str, Any] = {"seed": int(seed)}
+    if epochs is not None and "max_epochs" in allowed:
+        p["max_epochs"] = int(epochs)
+    if num_threads is not None and "num_threads" in allowed:
+        p["num_threads"] = int(num_threads)
+    p.update(dict(params or {}))
+    return p
+
+
+def model_save_info(ds: Dataset, channels: Sequence[str], *, model_type: str, config: Mapping[str, Any],
+                    tool: str = "softsense train") -> dict[str, Any]:
+    """The ``info`` for :func:`softsense.learn.modeldir.save_model` of a model trained on ``ds``.
+
+    ``channels`` are the dataset columns the model uses (a subset for the sensor studies).
+    """
+    di = ds.info
+    units = [di.channel_units[di.channels.index(c)] for c in channels]
+    layout_ids = (di.provenance or {}).get("layout_ids") or []
+    return {
+        "model_type": model_type, "robot": di.robot, "channels": list(channels), "channel_units": units,
+        "sensor_rate": di.sensor_rate, "marker_rate": di.marker_rate, "window": di.window,
+        "target_type": di.target_type, "grid": list(di.grid), "target_names": list(di.target_names),
+        "layout_id": layout_ids[0] if len(layout_ids) == 1 else None,
+        "config": dict(config), "tool": tool,
+        "provenance": {"dataset": ds.path, "dataset_provenance": di.provenance},
+    }
+
+
+def fit_on_dataset(dataset: Any, model_type: str, *, epochs: int | None = None, seed: int = 0,
+                   channels: Sequence[str] | None = None, max_train: int | None = None,
+                   max_val: int | None = None, params: Mapping[str, Any] | None = None, progress=None,
+                   checkpoint_dir: str | Path | None = None, resume: bool = False,
+                   num_threads: int | None = None) -> TrainedModel:
+    """Train a model on a dataset's train split (validation split for early stopping).
+
+    Parameters
+    ----------
+    dataset : a Dataset or an HDF5 dataset path
+    model_type : lstm | fnn | svr | svr-nystroem | mvlr
+    epochs : max epochs of the torch models (their default when None); ignored by the others
+    seed : model seed (initial weights, minibatch order, subsampling of SVR)
+    channels : the dataset channels to use as inputs, in order (all by default)
+    max_train, max_val : use at most this many training / validation frames, evenly spaced
+        over the split (all by default)
+    params : further hyper-parameters (``make_model``)
+    progress, checkpoint_dir, resume : passed to the estimator's ``fit``
+    num_threads : torch threads (torch models)
+
+    Normalisation statistics come from the (possibly thinned) training split only; the
+    validation split is used for early stopping, never for statistics.
+    """
+    from softsense.learn.models import make_model
+    from softsense.learn.spec import make_spec
+
+    ds = as_dataset(dataset)
+    di = ds.info
+    use = tuple(channels) if channels is not None else tuple(di.channels)
+    tr = split_arrays(ds, "train")
+    if tr.x.shape[0] == 0:
+        raise ConfigError(f"{ds.path}: the dataset has no training frames")
+    ti = thin_indices(tr.x.shape[0], max_train)
+    x = select_channels(tr.x, di.channels, use)[ti]
+    y = tr.y[ti]
+    va = split_arrays(ds, "val")
+    xv = yv = None
+    if va.x.shape[0]:
+        vi = thin_indices(va.x.shape[0], max_val)
+        xv, yv = select_channels(va.x, di.channels, use)[vi], va.y[vi]
+    spec = make_spec(di.target_type, di.grid if di.target_type == "bezier" else (0, 0), di.target_names)
+    p = _model_params(model_type, epochs, seed, params, num_threads)
+    est = make_model(model_type, **p)
+    t0 = time.perf_counter()
+    est.fit(x, y, spec=spec, X_val=xv, Y_val=yv, progress=progress, checkpoint_dir=checkpoint_dir, resume=resume)
+    dt = time.perf_counter() - t0
+    config = {"model_type": model_type, "epochs": epochs, "seed": int(seed), "channels": list(use),
+              "max_train": max_train, "max_val": max_val, "params": p}
+    info = model_save_info(ds, use, model_type=model_type, config=config)
+    info["training"] = {"dataset": ds.path, "n_train": int(x.shape[0]), "n_val": int(0 if xv is None else xv.shape[0]),
+                        "fit_seconds": round(dt, 3), "max_train": max_train}
+    return TrainedModel(est, info)
+
+
+def _fit_arrays(model_type: str, x, y, xv, yv, spec, *, epochs, seed, params=None, num_threads=None):
+    from softsense.learn.models import make_model
+
+    est = make_model(model_type, **_model_params(model_type, epochs, seed, params, num_threads))
+    return est.fit(x, y, spec=spec, X_val=xv if xv is not None and len(xv) else None,
+                   Y_val=yv if yv is not None and len(yv) else None)
+
+
+def _metric_keys(target_type: str) -> tuple[str, ...]:
+    return ("yaw_deg", "pitch_deg", "roll_deg", "geodesic_deg", "translation_mm") if target_type == "rigid" \
+        else ("surface_mm",)
+
+
+def _metric_cells(r: EvaluationResult) -> dict[str, Any]:
+    cells: dict[str, Any] = {}
+    for m in _metric_keys(r.target_type):
+        cells[f"{m} mean"] = r.summary[m].mean
+        cells[f"{m} std"] = r.summary[m].std
+    if "fit_mm" in r.summary:
+        cells["fit_mm mean"] = r.summary["fit_mm"].mean
+    return cells
+
+
+def _tick(progress: StudyProgress | None, label: str, done: int, total: int) -> None:
+    log.info("study: %s (%d/%d)", label, done + 1, total)
+    if progress is not None:
+        progress(label, done, total)
+
+
+def _datasets(datasets: Sequence[Any]) -> list[Dataset]:
+    out = [as_dataset(d) for d in datasets]
+    if not out:
+        raise ConfigError("no datasets given")
+    return out
+
+
+def _cols(rows: Sequence[Mapping[str, Any]], first: Sequence[str]) -> list[str]:
+    cols = list(first)
+    for r in rows:
+        for k in r:
+            if k not in cols:
+                cols.append(k)
+    return cols
+
+
+# ----------------------------------------------------------------------------- studies
+
+
+def study_models(datasets: Sequence[Any], *, models: Sequence[str] = PAPER_MODELS, epochs: int | None = 30,
+                 max_train: int | None = 20000, seed: int = 0, split: str = "test",
+                 svr_max_samples: int | None = 2000, progress: StudyProgress | None = None,
+                 num_threads: int | None = None) -> StudyResult:
+    """Every model on every dataset (e.g. one joint and one membrane dataset), evaluated on ``split``.
+
+    ``svr_max_samples`` : training samples of the exact RBF SVR (one regressor per output; its
+    cost grows with the square of the samples: 2000 keeps a 75-output membrane fit near half
+    a minute on one core); None for the model's own default.
+    """
+    dss = _datasets(datasets)
+    rows, results = [], []
+    jobs = [(d, m) for d in dss for m in models]
+    for k, (ds, m) in enumerate(jobs):
+        _tick(progress, f"{ds.info.robot}: {m}", k, len(jobs))
+        params = {"max_samples": int(svr_max_samples)} if (m == "svr" and svr_max_samples) else None
+        tm = fit_on_dataset(ds, m, epochs=epochs, seed=seed, max_train=max_train, params=params,
+                            num_threads=num_threads)
+        r = evaluate_model(tm, ds, split)
+        results.append(r)
+        rows.append({"robot": ds.info.robot, "model": m, "n_train": tm.info["training"]["n_train"],
+                     "fit_seconds": tm.info["training"]["fit_seconds"], **_metric_cells(r)})
+    config = {"datasets": [d.path for d in dss], "models": list(models), "epochs": epochs,
+              "max_train": max_train, "seed": seed, "split": split, "svr_max_samples": svr_max_samples}
+    return StudyResult("models", _cols(rows, ["robot", "model", "n_train"]), rows, results, config, [])
+
+
+def study_ldrs(datasets: Sequence[Any], *, model_type: str = "fnn", epochs: int | None = 30,
+               max_train: int | None = 20000, seed: int = 0, split: str = "test",
+               subsets: Mapping[str, Mapping[str, Sequence[str]]] | None = None,
+               progress: StudyProgress | None = None, num_threads: int | None = None) -> StudyResult:
+    """Prediction error against the number of LDRs (channel subsets of the same datasets).
+
+    ``subsets`` : robot -> {label: channel names}; default :func:`softsense.learn.data.ldr_subsets`.
+    Datasets lacking a subset's channels raise :class:`LayoutMismatchError`.
+    """
+    dss = _datasets(datasets)
+    rows, results = [], []
+    jobs = []
+    for ds in dss:
+        subs = (subsets or {}).get(ds.info.robot) or ldr_subsets(ds.info.robot)
+        for label, ch in subs.items():
+            missing = [c for c in ch if c not in ds.info.channels]
+            if missing:
+                raise LayoutMismatchError(f"{ds.path}: channels {missing} of subset {label!r} not in the dataset "
+                                          f"(it has {list(ds.info.channels)})")
+            jobs.append((ds, label, tuple(ch)))
+    for k, (ds, label, ch) in enumerate(jobs):
+        _tick(progress, f"{ds.info.robot}: {label}", k, len(jobs))
+        tm = fit_on_dataset(ds, model_type, epochs=epochs, seed=seed, channels=ch, max_train=max_train,
+                            num_threads=num_threads)
+        r = evaluate_model(tm, ds, split)
+        results.append(r._replace(model_type=f"{model_type} {label}"))
+        rows.append({"robot": ds.info.robot, "sensors": label, "n_channels": len(ch), "channels": " ".join(ch),
+                     "model": model_type, **_metric_cells(r)})
+    config = {"datasets": [d.path for d in dss], "model_type": model_type, "epochs": epochs,
+              "max_train": max_train, "seed": seed, "split": split}
+    return StudyResult("ldrs", _cols(rows, ["robot", "sensors", "n_channels"]), rows, results, config, [])
+
+
+def study_grid(source: Sequence[Any], *, grids: Sequence[Sequence[int] | str] = ((4, 4), (5, 5), (6, 6)),
+               test: Sequence[Any] = (), model_type: str = "fnn", window: int = 10, val_fraction: float = 0.2,
+               epochs: int | None = 30, max_train: int | None = 20000, seed: int = 0, split: str = "test",
+               progress: StudyProgress | None = None, num_threads: int | None = None) -> StudyResult:
+    """Fitting error and prediction error per Bezier control grid of the membrane.
+
+    ``source`` : membrane Captures (a dataset is built per grid from the same captures, with the
+    same split seed, so the episodes and frames are identical), or Datasets that differ only
+    in the grid (then ``grids`` is ignored). ``test`` : further test captures.
+    """
+    from softsense.capture.types import Capture
+
+    items = list(source)
+    if not items:
+        raise ConfigError("no captures or datasets given")
+    if all(isinstance(c, Capture) for c in items):
+        dss = []
+        for g in grids:
+            info, eps, _ = build_dataset(items, robot="membrane", grid=parse_grid(g), window=window,
+                                         test=list(test), val_fraction=val_fraction, seed=seed)
+            dss.append(Dataset(info, tuple(eps), f"<membrane {info.grid[0]}x{info.grid[1]}>"))
+    else:
+        dss = _datasets(items)
+    for d in dss:
+        if d.info.target_type != "bezier":
+            raise LayoutMismatchError(f"{d.path}: the grid study needs membrane (Bezier) datasets")
+    sizes = {tuple(d.split_sizes().items()) for d in dss}
+    notes = [] if len(sizes) == 1 else ["the datasets differ in their split sizes: fitting may have dropped "
+                                        "different frames per grid"]
+    rows, results = [], []
+    for k, ds in enumerate(dss):
+        g = ds.info.grid
+        _tick(progress, f"grid {g[0]}x{g[1]}", k, len(dss))
+        tm = fit_on_dataset(ds, model_type, epochs=epochs, seed=seed, max_train=max_train, num_threads=num_threads)
+        r = evaluate_model(tm, ds, split)
+        results.append(r)
+        rows.append({"grid": f"{g[0]}x{g[1]}", "n_ctrl": g[0] * g[1], "model": model_type,
+                     "fit_mm mean": r.summary["fit_mm"].mean, "fit_mm std": r.summary["fit_mm"].std,
+                     "surface_mm mean": r.summary["surface_mm"].mean, "surface_mm std": r.summary["surface_mm"].std,
+                     "n_test_frames": r.n_frames})
+    config = {"grids": [list(d.info.grid) for d in dss], "model_type": model_type, "window": window,
+              "val_fraction": val_fraction, "epochs": epochs, "max_train": max_train, "seed": seed, "split": split}
+    return StudyResult("grid", _cols(rows, ["grid", "n_ctrl"]), rows, results, config, notes)
+
+
+def study_transfer(sim: Any, real: Any, *, fractions: Sequence[float] = (0.01, 0.05, 0.2, 1.0),
+                   model_type: str = "fnn", strategies: Sequence[str] = ("adapter", "heads", "full"),
+                   epochs: int | None = 30, finetune_epochs: int = 30, max_train: int | None = 20000,
+                   seed: int = 0, params: Mapping[str, Any] | None = None,
+                   progress: StudyProgress | None = None, num_threads: int | None = None) -> StudyResult:
+    """Test error on the "real" robot against the fraction of real training data used.
+
+    Parameters
+    ----------
+    sim : dataset of the simulated robot (pre-training: its train/val splits)
+    real : dataset of the "real" robot (same channels, window, targets); its train split is
+        the real training set (a prefix ``fraction`` of each episode is used, and of each
+        validation episode for early stopping); its test split is the test set
+    fractions : amounts of real training data, fractions of the real training split
+    model_type : a torch model (lstm or fnn)
+    strategies : fine-tuning strategies compared with training from scratch
+    epochs : pre-training / from-scratch epochs; finetune_epochs : fine-tuning epochs
+    params : further hyper-parameters of the pre-trained and the from-scratch models
+
+    Rows: ``method`` = ``pretrained (no adaptation)`` (fraction 0), ``from scratch``,
+    ``fine-tuned (<strategy>)``; errors on the real test split.
+    """
+    from softsense.learn.finetune import finetune, fraction_indices
+    from softsense.learn.spec import make_spec
+
+    if model_type not in TORCH_MODELS:
+        raise ConfigError(f"the transfer study fine-tunes a torch model (lstm or fnn), not {model_type!r}")
+    s_ds, r_ds = as_dataset(sim), as_dataset(real)
+    si, ri = s_ds.info, r_ds.info
+    for key in ("channels", "window", "target_type", "grid", "target_names"):
+        if tuple(np.atleast_1d(getattr(si, key))) != tuple(np.atleast_1d(getattr(ri, key))):
+            raise LayoutMismatchError(f"sim and real datasets differ in {key}: {getattr(si, key)} vs {getattr(ri, key)}")
+    rtr, rva = split_arrays(r_ds, "train"), split_arrays(r_ds, "val")
+    if rtr.x.shape[0] == 0 or split_arrays(r_ds, "test").x.shape[0] == 0:
+        raise ConfigError("the real dataset needs a train and a test split")
+    spec = make_spec(ri.target_type, ri.grid if ri.target_type == "bezier" else (0, 0), ri.target_names)
+    fr = sorted({float(f) for f in fractions})
+    total = 1 + len(fr) * (1 + len(strategies))
+    done = 0
+    _tick(progress, "pre-training on simulation", done, total)
+    pre = fit_on_dataset(s_ds, model_type, epochs=epochs, seed=seed, max_train=max_train, params=params,
+                         num_threads=num_threads)
+    done += 1
+    base_info = dict(pre.info)
+    rows, results = [], []
+
+    def record(method: str, f: float, n: int, est, info_extra: Mapping[str, Any]):
+        info = dict(base_info, model_type=model_type)
+        r = evaluate_model((est, info), r_ds, "test")
+        r = r._replace(model_type=f"{method} @ {f:g}", info={**r.info, **info_extra})
+        results.append(r)
+        rows.append({"method": method, "fraction": f, "n_real_frames": n, **_metric_cells(r)})
+
+    record("pretrained (no adaptation)", 0.0, 0, pre.estimator, {"method": "zero-shot"})
+    rs = evaluate_model(pre, s_ds, "test") if split_arrays(s_ds, "test").x.shape[0] else None
+    for f in fr:
+        idx = fraction_indices(rtr.episode, f)
+        idx = idx[thin_indices(idx.size, max_train)]
+        vidx = fraction_indices(rva.episode, f) if rva.x.shape[0] else np.zeros(0, np.int64)
+        x, y = rtr.x[idx], rtr.y[idx]
+        xv, yv = (rva.x[vidx], rva.y[vidx]) if vidx.size else (None, None)
+        _tick(progress, f"from scratch, {f:g} of the real data", done, total)
+        est = _fit_arrays(model_type, x, y, xv, yv, spec, epochs=epochs, seed=seed, params=params,
+                          num_threads=num_threads)
+        done += 1
+        record("from scratch", f, int(idx.size), est, {"method": "scratch", "fraction": f})
+        for s in strategies:
+            _tick(progress, f"fine-tune ({s}), {f:g} of the real data", done, total)
+            ft, summ = finetune(pre.estimator, x, y, strategy=s, epochs=finetune_epochs, seed=seed,
+                                X_val=xv, Y_val=yv)
+            done += 1
+            record(f"fine-tuned ({s})", f, int(idx.size), ft, {"method": f"finetune-{s}", "fraction": f,
+                                                              "finetune_epochs": summ.epochs})
+    notes = [f"pre-trained {model_type} on {pre.info['training']['n_train']} simulated frames; real training "
+             f"split has {rtr.x.shape[0]} frames (fractions are prefixes of each real episode)"]
+    if rs is not None:
+        key = "geodesic_deg" if ri.target_type == "rigid" else "surface_mm"
+        notes.append(f"the pre-trained model on the simulated test split: mean {key} {rs.summary[key].mean:.3f}")
+    config = {"sim": s_ds.path, "real": r_ds.path, "fractions": fr, "model_type": model_type,
+              "strategies": list(strategies), "epochs": epochs, "finetune_epochs": finetune_epochs,
+              "max_train": max_train, "seed": seed, "params": dict(params or {})}
+    return StudyResult("transfer", _cols(rows, ["method", "fraction", "n_real_frames"]), rows, results, config, notes)
+
+
+#: default "reality": a second build of the robot with shifted parameters, as
+#: ``softsense.synth.simulate_episode(..., overrides=...)`` overrides (keys of the robot config)
+REALITY_GAP: dict[str, dict[str, Any]] = {"joint": {}, "membrane": {}}
+
+
+def simulated_transfer_datasets(robot: str = "joint", *, episodes: int = 4, duration_s: float = 20.0,
+                                seed: int = 0, overrides: Mapping[str, Any] | None = None,
+                                grid: Sequence[int] = (5, 5), window: int = 10,
+                                val_fraction: float = 0.25) -> tuple[Dataset, Dataset]:
+    """A simulated and a "real" dataset of one robot, for :func:`study_transfer`.
+
+    Both come from :func:`softsense.synth.simulate_episode`: ``episodes`` training episodes of
+    the nominal robot (seeds ``seed + k``) plus one test episode (``sequence="test"``), and the
+    same for the shifted robot (``overrides``, default :data:`REALITY_GAP`, seeds
+    ``seed + 1000 + k``), each ``duration_s`` seconds.
+    """
+    try:
+        from softsense.synth import simulate_episode
+    except ImportError as exc:  # the simulator is optional at this layer
+        raise ConfigError(f"the simulator (softsense.synth) is not available: {exc}") from exc
+    gap = dict(REALITY_GAP.get(robot, {}) if overrides is None else overrides)
+    out = []
+    for base, ov in ((seed, None), (seed + 1000, gap or None)):
+        caps = [simulate_episode(robot, duration_s=duration_s, seed=base + k, sequence="train", overrides=ov)
+                for k in range(int(episodes))]
+        test = [simulate_episode(robot, duration_s=duration_s, seed=base + 500, sequence="test", overrides=ov)]
+        info, eps, _ = build_dataset(caps, robot=robot, grid=grid, window=window, test=test,
+                                     val_fraction=val_fraction, seed=seed)
+        out.append(Dataset(info, tuple(eps), f"<simulated {robot}{' (shifted)' if ov else ''}>"))
+    return out[0], out[1]
+
+
+# ----------------------------------------------------------------------------- output
+
+
+def _plot(study: StudyResult):
+    from softsense.learn.report import _figure, fig_comparison
+
+    name = study.name
+    if name == "models":
+        return fig_comparison([r for r in study.results if r is not None], "Model comparison (test split)")
+    if name == "ldrs":
+        robots = list(dict.fromkeys(r["robot"] for r in study.rows))
+        fig = _figure(5.0 * len(robots), 3.6)
+        axes = fig.subplots(1, len(robots), squeeze=False)[0]
+        for ax, robot in zip(axes, robots):
+            rr = [(row, res) for row, res in zip(study.rows, study.results) if row["robot"] == robot]
+            if robot == "joint":
+                mets = [("geodesic_deg", "deg"), ("translation_mm", "mm")]
+            else:
+                mets = [("surface_mm", "mm")]
+            xs = np.arange(len(rr))
+            w = 0.8 / len(mets)
+            for j, (m, unit) in enumerate(mets):
+                vals = [row[f"{m} mean"] for row, _ in rr]
+                errs = [row[f"{m} std"] for row, _ in rr]
+                ax.bar(xs + (j - (len(mets) - 1) / 2) * w, vals, w, yerr=errs, capsize=2, label=f"{m} ({unit})",
+                       error_kw={"elinewidth": 0.6, "alpha": 0.6})
+            ax.set_xticks(xs, [row["sensors"] for row, _ in rr], fontsize=8)
+            ax.set_title(f"{robot}: error vs number of LDRs", fontsize=10)
+            ax.set_ylim(bottom=0)
+            ax.legend(fontsize=8)
+        return fig
+    if name == "grid":
+        fig = _figure(5.5, 3.6)
+        ax = fig.subplots()
+        xs = np.arange(len(study.rows))
+        ax.bar(xs - 0.2, [r["fit_mm mean"] for r in study.rows], 0.4, label="fitted surface vs markers")
+        ax.bar(xs + 0.2, [r["surface_mm mean"] for r in study.rows], 0.4, label="predicted surface vs markers")
+        ax.set_xticks(xs, [r["grid"] for r in study.rows])
+        ax.set_xlabel("control points")
+        ax.set_ylabel("mean distance (mm)")
+        ax.set_title("Bezier resolution: fitting vs prediction error", fontsize=10)
+        ax.legend(fontsize=8)
+        return fig
+    if name == "transfer":
+        tt = study.results[0].target_type if study.results and study.results[0] is not None else "bezier"
+        mets = [("geodesic_deg", "rotation error (deg)"), ("translation_mm", "translation error (mm)")] \
+            if tt == "rigid" else [("surface_mm", "marker-to-surface distance (mm)")]
+        fig = _figure(5.2 * len(mets), 3.8)
+        axes = fig.subplots(1, len(mets), squeeze=False)[0]
+        methods = [m for m in dict.fromkeys(r["method"] for r in study.rows) if m != "pretrained (no adaptation)"]
+        zero = [r for r in study.rows if r["method"] == "pretrained (no adaptation)"]
+        for ax, (m, label) in zip(axes, mets):
+            for k, meth in enumerate(methods):
+                rr = sorted((r for r in study.rows if r["method"] == meth), key=lambda r: r["fraction"])
+                ax.plot([100 * r["fraction"] for r in rr], [r[f"{m} mean"] for r in rr], "o-", color=f"C{k}",
+                        label=meth)
+            if zero:
+                ax.axhline(zero[0][f"{m} mean"], color="0.4", ls="--", label="pre-trained, no adaptation")
+            ax.set_xscale("log")
+            ax.set_xlabel("real training data (% of the real training split)")
+            ax.set_ylabel(f"mean {label}")
+            ax.set_ylim(bottom=0)
+            ax.legend(fontsize=7)
+        fig.suptitle("Sim-to-real: test error on the real robot", fontsize=11)
+        return fig
+    raise ConfigError(f"unknown study {name!r}")
+
+
+def write_study(study: StudyResult, out_dir: str | Path, *, seed: int | None = None,
+                with_report: bool = True) -> Path:
+    """Write ``study.json``, ``study.md`` and ``<name>.png`` (plus, for ``models``, the full
+    evaluation report with histograms and time series) into ``out_dir``; returns study.md."""
+    from softsense.learn.report import atomic_dir, json_text, markdown_table, save_figure, write_report
+
+    out_dir = Path(out_dir)
+    prov = provenance(tool=f"softsense study {study.name}", config=study.config,
+                      seed=study.config.get("seed", seed))
+    with atomic_dir(out_dir) as tmp:
+        save_figure(_plot(study), tmp / f"{study.name}.png")
+        md = [f"# softsense study: {study.name}", "",
+              f"softsense {prov['softsense_version']}, created {prov['created_utc']}, seed {prov['seed']}.", "",
+              "Errors on the test split; rotation in degrees (z-y'-x'' angle differences, geodesic angle), "
+              "translation and surface distance in mm; `fit_mm` = fitting error of the captured targets.", "",
+              markdown_table(study.columns, [[r.get(c) for c in study.columns] for r in study.rows]), ""]
+        md += [f"Note: {n}" for n in study.notes] + ([""] if study.notes else [])
+        md += [f"![{study.name}]({study.name}.png)", ""]
+        if study.name == "models" and with_report and any(r is not None for r in study.results):
+            write_report([r for r in study.results if r is not None], tmp / "report",
+                         title="Model comparison report", config=study.config, seed=prov["seed"],
+                         tool="softsense study models")
+            md += ["Full evaluation report (histograms, time series, membrane error map): "
+                   "[report/report.md](report/report.md)", ""]
+        md += ["## Provenance", "", "```json", json_text(prov), "```", ""]
+        (tmp / "study.md").write_text("\n".join(md), encoding="utf-8")
+        (tmp / "study.json").write_text(json_text({"study": study.name, "columns": study.columns,
+                                                   "rows": study.rows, "notes": study.notes,
+                                                   "provenance": prov}), encoding="utf-8")
+    return out_dir / "study.md"

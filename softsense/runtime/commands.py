@@ -1,0 +1,258 @@
+"""CLI commands of the runtime: ``softsense device`` and ``softsense live``.
+
+Registry entries (softsense/cli.py): ``"device": ("softsense.runtime.commands:device", ...)``
+and ``"live": ("softsense.runtime.commands:live", ...)``. Also runnable without the registry:
+``python -m softsense.runtime.commands device|live ...``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+
+from softsense.errors import ConfigError, SoftsenseError
+
+__all__ = ["configure_device", "run_device", "configure_live", "run_live", "main"]
+
+log = logging.getLogger(__name__)
+
+
+def _say(msg: str) -> None:
+    print(msg, flush=True)
+
+
+# ---------------------------------------------------------------------------------------------
+# softsense device
+# ---------------------------------------------------------------------------------------------
+def configure_device(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("robot", help="robot name (joint, membrane) or TOML path; recorded as the stream's robot")
+    parser.add_argument("--replay", metavar="CAPTURE", help="replay the LDR channels of this capture (loops)")
+    parser.add_argument("--link", metavar="PATH", help="symlink PATH to the pty (re-pointed on replug)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the synthetic source (default 0)")
+    parser.add_argument("--rate", type=float, default=1000.0, help="samples per second (default 1000)")
+    parser.add_argument("--channels", type=int, default=12, help="channels of the synthetic source (default 12)")
+    parser.add_argument("--format", choices=("binary", "csv"), default="binary", help="wire format (default binary)")
+    parser.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+
+
+def _robot_check(robot: str) -> None:
+    try:
+        from softsense.assets import robot_path
+    except ImportError:  # pragma: no cover
+        return
+    robot_path(robot)  # ConfigError for an unknown robot
+
+
+def run_device(args: argparse.Namespace) -> int:
+    from softsense.runtime.device import ReplaySource, SyntheticSource, VirtualDevice
+
+    _robot_check(args.robot)
+    if not args.rate > 0:
+        raise ConfigError("--rate must be positive")
+    if args.replay:
+        from softsense.capture import read_capture
+
+        source = ReplaySource(read_capture(args.replay))
+        what = f"replay of {args.replay} ({source.samples.shape[0]} samples, {len(source.channels)} channels)"
+    else:
+        if not 1 <= args.channels <= 32:
+            raise ConfigError("--channels must be in 1..32")
+        source = SyntheticSource(args.channels, seed=args.seed, rate=args.rate)
+        what = f"synthetic source (seed {args.seed}, {args.channels} channels)"
+    dev = VirtualDevice(source, rate=args.rate, link=args.link, fmt=args.format)
+    stop = threading.Event()
+    _install_sigterm(stop)
+    dev.replug()
+    _say(f"device: {dev.port}" + (f" (link {args.link})" if args.link else ""))
+    _say(f"device: {args.robot}, {what}, {args.rate:g} Hz, {args.format} frames")
+    dev.start()
+    t0 = time.monotonic()
+    try:
+        while not stop.wait(0.2):
+            if args.duration is not None and time.monotonic() - t0 >= args.duration:
+                break
+    except KeyboardInterrupt:
+        pass
+    finally:
+        dev.close()
+    st = dev.stats
+    _say(f"device: sent {st.sent} frames, dropped {st.dropped}, bursts {st.bursts}")
+    return 0
+
+
+# ---------------------------------------------------------------------------------------------
+# softsense live
+# ---------------------------------------------------------------------------------------------
+def configure_live(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--port", required=True, help="serial port (or pty / symlink from `softsense device`)")
+    parser.add_argument("--model", required=True, metavar="MODEL_DIR", help="exported model directory")
+    parser.add_argument("--rate", default="50", help="predictions per second, or 'every' (default 50)")
+    parser.add_argument("--record", metavar="FILE", help="record the raw frames to a sensor log")
+    parser.add_argument("--view", action="store_true", help="serve the live view on 127.0.0.1")
+    parser.add_argument("--view-port", type=int, default=8765, help="live view port (default 8765; 0 = any)")
+    parser.add_argument("--publish", metavar="ADDR", help="send predictions over UDP to host:port")
+    parser.add_argument("--format", choices=("binary", "csv"), default="binary", help="wire format (default binary)")
+    parser.add_argument("--baud", type=int, default=2_000_000, help="UART baud rate (ignored by USB CDC / ptys)")
+    parser.add_argument("--connect-timeout", type=float, default=30.0,
+                        help="seconds to wait for the first frame (default 30)")
+    parser.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1: lowest latency)")
+    parser.add_argument("--radius", type=float, default=None, help="joint marker radius for the view, m")
+
+
+def _install_sigterm(stop: threading.Event) -> None:
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, lambda *_: stop.set())
+
+
+def _parse_rate(text: str) -> float | None:
+    if str(text).lower() == "every":
+        return None
+    try:
+        r = float(text)
+    except ValueError:
+        raise ConfigError(f"--rate must be a number of Hz or 'every', got {text!r}") from None
+    if not r > 0:
+        raise ConfigError("--rate must be positive")
+    return r
+
+
+def _joint_radius(robot: str) -> float:
+    try:
+        from softsense.assets import load_robot_toml
+
+        return float(load_robot_toml(robot)["markers"]["bottom_radius_mm"]) * 1e-3
+    except Exception:  # noqa: BLE001 - the view falls back to a default
+        return 0.045
+
+
+class _Recorder:
+    """Reader listener appending every received frame to a sensor log."""
+
+    def __init__(self, path: str, channels, rate: float, metadata: dict):
+        from softsense.capture.sensorlog import SensorLogWriter
+
+        self.writer = SensorLogWriter(path, channels, rate=rate, metadata=metadata, flush_every=50)
+        self._lock = threading.Lock()
+
+    def __call__(self, ring, first: int, n: int, host_time_s: float, mono_s: float) -> None:
+        with self._lock:
+            if self.writer is None:
+                return
+            for k in range(first, first + n):
+                i = k % ring.capacity
+                self.writer.append(host_time_s, int(ring.device_time_us[i]), int(ring.seq[i]), ring.values[i])
+
+    def close(self) -> int:
+        with self._lock:
+            n = self.writer.n_samples if self.writer is not None else 0
+            if self.writer is not None:
+                self.writer.close()
+                self.writer = None
+            return n
+
+
+def run_live(args: argparse.Namespace) -> int:
+    from softsense.runtime.model import check_layout, load_model
+    from softsense.runtime.predictor import LivePredictor
+    from softsense.runtime.publish import PredictionPublisher
+    from softsense.runtime.serial_reader import SerialReader
+
+    rate = _parse_rate(args.rate)
+    model = load_model(args.model)
+    spec = model.spec
+    if model.backend == "torchscript":
+        import torch
+
+        torch.set_num_threads(max(1, args.threads))
+    if rate is not None and rate > spec.sensor_rate:
+        raise ConfigError(f"--rate {rate:g} Hz exceeds the model's sensor rate {spec.sensor_rate:g} Hz")
+    publisher = PredictionPublisher(args.publish) if args.publish else None
+    predictor = LivePredictor(model, rate=rate, publisher=publisher)
+    reader = SerialReader(args.port, baudrate=args.baud, fmt=args.format,
+                          capacity=max(10_000, 4 * spec.window))
+    stop = threading.Event()
+    _install_sigterm(stop)
+    recorder = view = None
+    reader.start()
+    try:
+        _say(f"live: waiting for frames on {args.port} (model {spec.model_type}, {spec.robot}, "
+             f"{spec.n_channels} channels x {spec.window} samples)")
+        t0 = time.monotonic()
+        while not reader.first_frame.wait(0.1):
+            if stop.is_set() or time.monotonic() - t0 > args.connect_timeout:
+                raise SoftsenseError(
+                    f"no frames from {args.port} within {args.connect_timeout:g} s "
+                    f"(expected {args.format} frames of {spec.n_channels} channels)")
+        if args.format == "csv":  # the board announces its channel names about once a second
+            t1 = time.monotonic()
+            while reader.channels is None and time.monotonic() - t1 < 2.5 and not stop.is_set():
+                time.sleep(0.05)
+        check_layout(spec, reader.n_channels, reader.channels)
+        if args.record:
+            recorder = _Recorder(args.record, spec.channels, spec.sensor_rate,
+                                 {"robot": spec.robot, "port": args.port, "model": str(args.model),
+                                  "format": args.format})
+            reader.listeners.append(recorder)
+        reader.listeners.append(predictor)
+        if args.view:
+            from softsense.runtime.liveview import LiveView, build_snapshot
+
+            radius = args.radius if args.radius is not None else _joint_radius(spec.robot)
+            view = LiveView(lambda: build_snapshot(predictor=predictor, reader=reader, channels=spec.channels,
+                                                   radius=radius), port=args.view_port).start()
+            _say(f"live: view at {view.url}")
+        _say(f"live: predicting {'every sample' if rate is None else f'at {rate:g} Hz'}"
+             + (f", publishing to {args.publish}" if args.publish else "")
+             + (f", recording to {args.record}" if args.record else ""))
+        t0 = time.monotonic()
+        try:
+            while not stop.wait(0.2):
+                if args.duration is not None and time.monotonic() - t0 >= args.duration:
+                    break
+        except KeyboardInterrupt:
+            _say("live: interrupted, shutting down")
+    finally:
+        reader.stop()
+        n_rec = recorder.close() if recorder is not None else 0
+        if view is not None:
+            view.close()
+        if publisher is not None:
+            publisher.close()
+    rs, ps = reader.stats, predictor.stats
+    d = rs.decoder
+    _say(f"live: {rs.frames} frames, {ps.predictions} predictions, lost {d.lost_frames}, crc errors "
+         f"{d.crc_errors}, disconnects {rs.disconnects}, latency p50 {ps.latency_p50_s * 1e3:.3f} ms "
+         f"p99 {ps.latency_p99_s * 1e3:.3f} ms" + (f", recorded {n_rec} frames" if args.record else ""))
+    return 0
+
+
+# ---------------------------------------------------------------------------------------------
+def main(argv: list[str] | None = None) -> int:
+    """``python -m softsense.runtime.commands device|live ...`` (same as ``softsense device|live``)."""
+    parser = argparse.ArgumentParser(prog="python -m softsense.runtime.commands")
+    parser.add_argument("-v", "--verbose", action="count", default=0)
+    sub = parser.add_subparsers(dest="command", required=True)
+    configure_device(sub.add_parser("device", help="virtual sensor board on a pty"))
+    configure_live(sub.add_parser("live", help="live predictor"))
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING - 10 * min(args.verbose, 2),
+                        format="%(levelname)s %(name)s: %(message)s")
+    run = run_device if args.command == "device" else run_live
+    try:
+        return int(run(args) or 0)
+    except SoftsenseError as exc:
+        print(f"softsense {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"softsense {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,110 @@
+"""The learning commands end to end through softsense.cli.main (registry entries patched in)."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from softsense import cli
+from softsense.capture.io import write_capture
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "learn"))
+from test_data_fakes import fake_capture  # noqa: E402
+
+torch.set_num_threads(1)
+
+ENTRIES = {name: (f"softsense.learn.commands:{name}", name) for name in
+           ("dataset", "train", "evaluate", "report", "study", "finetune")}
+
+
+@pytest.fixture(autouse=True)
+def registry(monkeypatch):
+    monkeypatch.setattr(cli, "COMMANDS", {**cli.COMMANDS, **ENTRIES})
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+    d = tmp_path_factory.mktemp("caps")
+    out = {"train": [], "test": []}
+    for s in range(3):
+        p = d / f"joint_{s}.c3d"
+        write_capture(fake_capture("joint", duration_s=1.5, seed=s, phase=0.6 * s), p)
+        out["train"].append(str(p))
+    p = d / "joint_test.c3d"
+    write_capture(fake_capture("joint", duration_s=1.5, seed=40, phase=0.3, sequence="test"), p)
+    out["test"].append(str(p))
+    p = d / "joint_swapped.c3d"
+    write_capture(fake_capture("joint", duration_s=1.0, seed=41,
+                               channels=tuple(f"LDR{i:02d}" for i in range(12, 0, -1))), p)
+    out["swapped"] = str(p)
+    return out
+
+
+def test_dataset_train_evaluate_report(files, tmp_path, capsys):
+    data = tmp_path / "d.h5"
+    assert cli.main(["dataset", *files["train"], *files["test"], "--robot", "joint", "--out", str(data),
+                     "--val-fraction", "0.34"]) == 0
+    out = capsys.readouterr().out
+    assert "frames per split" in out and data.is_file()
+    model = tmp_path / "m"
+    assert cli.main(["train", str(data), "--model", "mvlr", "--out", str(model), "--no-progress"]) == 0
+    mj = json.loads((model / "model.json").read_text())
+    assert mj["model_type"] == "mvlr" and "test" in mj["metrics"]
+    capsys.readouterr()
+    res = tmp_path / "r.json"
+    assert cli.main(["evaluate", str(model), str(data), "--json", "--out", str(res)]) == 0
+    summ = json.loads(capsys.readouterr().out)
+    assert summ["split"] == "test" and summ["summary"]["translation_mm"]["mean"] > 0
+    assert mj["metrics"]["test"]["translation_mm"]["mean"] == pytest.approx(summ["summary"]["translation_mm"]["mean"])
+    rep = tmp_path / "rep"
+    assert cli.main(["report", str(res), "--out", str(rep)]) == 0
+    assert (rep / "report.md").is_file() and (rep / "comparison.png").is_file()
+
+
+def test_finetune_and_mismatch(files, tmp_path, capsys):
+    data = tmp_path / "d.h5"
+    assert cli.main(["dataset", *files["train"], "--test", *files["test"], "--robot", "joint",
+                     "--out", str(data)]) == 0
+    model = tmp_path / "fnn"
+    assert cli.main(["train", str(data), "--model", "fnn", "--epochs", "3", "--out", str(model),
+                     "--no-progress", "--threads", "1"]) == 0
+    assert not (tmp_path / "fnn.checkpoint").exists()
+    ft = tmp_path / "ft"
+    assert cli.main(["finetune", str(model), *files["train"][:2], "--test", *files["test"], "--epochs", "2",
+                     "--fraction", "0.5", "--out", str(ft), "--no-progress"]) == 0
+    mj = json.loads((ft / "model.json").read_text())
+    assert mj["training"]["finetune"]["strategy"] == "adapter"
+    assert mj["channels"] == json.loads((model / "model.json").read_text())["channels"]
+    assert "test_before_finetune" in mj["metrics"]
+    capsys.readouterr()
+    bad = tmp_path / "bad"
+    assert cli.main(["finetune", str(model), files["swapped"], "--out", str(bad), "--no-progress"]) == 2
+    assert "channels" in capsys.readouterr().err
+    assert not bad.exists()
+    # mvlr models cannot be fine-tuned: a clear error, exit 2
+    lin = tmp_path / "lin"
+    assert cli.main(["train", str(data), "--model", "mvlr", "--out", str(lin), "--no-progress"]) == 0
+    assert cli.main(["finetune", str(lin), *files["train"][:1], "--out", str(tmp_path / "x")]) == 2
+
+
+def test_dataset_refuses_mismatched_channels(files, tmp_path, capsys):
+    out = tmp_path / "bad.h5"
+    assert cli.main(["dataset", files["train"][0], files["swapped"], "--robot", "joint", "--out", str(out)]) == 2
+    assert "LDR" in capsys.readouterr().err and not out.exists()
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_study_ldrs_cli(files, tmp_path, capsys):
+    data = tmp_path / "d.h5"
+    assert cli.main(["dataset", *files["train"], *files["test"], "--robot", "joint", "--out", str(data)]) == 0
+    out = tmp_path / "ldrs"
+    assert cli.main(["study", "ldrs", str(data), "--model", "mvlr", "--out", str(out)]) == 0
+    d = json.loads((out / "study.json").read_text())
+    assert [r["n_channels"] for r in d["rows"]] == [1, 4, 12]
+    assert (out / "ldrs.png").is_file()
+    assert cli.main(["study", "transfer", "--out", str(tmp_path / "t")]) == 2
