@@ -26,6 +26,7 @@ __all__ = ["main", "COMMANDS"]
 COMMANDS: dict[str, tuple[str, str]] = {
     "inspect": ("softsense.capture.commands:inspect", "describe capture files (Nexus CSV, C3D, HDF5, sensor logs)"),
     "fit-shape": ("softsense.shape_commands:fit_shape", "turn marker trajectories into shape targets, report fit errors"),
+    "simulate": ("softsense.synth_commands:simulate", "simulate a robot and write synthetic Vicon captures"),
     "demo": ("softsense.demo", "run the main job on built-in defaults and write its report"),
 }
 

@@ -516,6 +516,34 @@ def _plot(study: StudyResult):
     raise ConfigError(f"unknown study {name!r}")
 
 
+def _extra_plots(study: StudyResult) -> list[tuple[str, Any]]:
+    """Further figures of a study: (file name, Figure)."""
+    from softsense.learn.report import _figure
+
+    out = []
+    if study.name == "ldrs":
+        robots = list(dict.fromkeys(r["robot"] for r in study.rows))
+        fig = _figure(5.0 * len(robots), 3.4)
+        axes = fig.subplots(1, len(robots), squeeze=False)[0]
+        for ax, robot in zip(axes, robots):
+            key = "geodesic_deg" if robot == "joint" else "surface_mm"
+            rr = [(row, res) for row, res in zip(study.rows, study.results) if row["robot"] == robot and res is not None]
+            if not rr:
+                continue
+            hi = max(np.nanpercentile(res.errors[key], 99) for _, res in rr)
+            edges = np.linspace(0, max(hi, 1e-9), 50)
+            for row, res in rr:
+                e = res.errors[key]
+                ax.hist(e[np.isfinite(e)], bins=edges, histtype="step", lw=1.4,
+                        label=f"{row['sensors']}: mean {res.summary[key].mean:.2f}, std {res.summary[key].std:.2f}")
+            ax.set_xlabel("rotation angle error (deg)" if robot == "joint" else "marker-to-surface distance (mm)")
+            ax.set_ylabel("samples")
+            ax.set_title(f"{robot}: error distribution per sensor set", fontsize=10)
+            ax.legend(fontsize=7)
+        out.append(("ldrs_hist.png", fig))
+    return out
+
+
 def write_study(study: StudyResult, out_dir: str | Path, *, seed: int | None = None,
                 with_report: bool = True) -> Path:
     """Write ``study.json``, ``study.md`` and ``<name>.png`` (plus, for ``models``, the full
@@ -527,6 +555,9 @@ def write_study(study: StudyResult, out_dir: str | Path, *, seed: int | None = N
                       seed=study.config.get("seed", seed))
     with atomic_dir(out_dir) as tmp:
         save_figure(_plot(study), tmp / f"{study.name}.png")
+        extra = _extra_plots(study)
+        for name, fig in extra:
+            save_figure(fig, tmp / name)
         md = [f"# softsense study: {study.name}", "",
               f"softsense {prov['softsense_version']}, created {prov['created_utc']}, seed {prov['seed']}.", "",
               "Errors on the test split; rotation in degrees (z-y'-x'' angle differences, geodesic angle), "
@@ -534,6 +565,7 @@ def write_study(study: StudyResult, out_dir: str | Path, *, seed: int | None = N
               markdown_table(study.columns, [[r.get(c) for c in study.columns] for r in study.rows]), ""]
         md += [f"Note: {n}" for n in study.notes] + ([""] if study.notes else [])
         md += [f"![{study.name}]({study.name}.png)", ""]
+        md += [line for name, _ in extra for line in (f"![{name[:-4]}]({name})", "")]
         if study.name == "models" and with_report and any(r is not None for r in study.results):
             write_report([r for r in study.results if r is not None], tmp / "report",
                          title="Model comparison report", config=study.config, seed=prov["seed"],

@@ -4,6 +4,7 @@ Takes chamber meshes and body poses as plain arrays (never simulator objects). S
 docs/optics.md for the model, its parameters and its choices.
 """
 
+from softsense.optics.fast import FastOptics, build_fast_optics, fast_frame_irradiance
 from softsense.optics.frame import OpticsModel, build_optics_model, frame_irradiance
 from softsense.optics.layout import (ChamberSensors, Param, SensorLayout, SensorMount, chamber_sensors, channel_names,
                                      layout_path, load_layout, ldr_model_from_layout, parse_layout, randomize_layout,
@@ -16,19 +17,20 @@ from softsense.optics.reference import McEstimate, mc_indirect
 from softsense.optics.table import IrradianceTable
 from softsense.optics.transport import (ChamberMesh, Irradiance, LedArray, PatchGrouping, ReceiverArray, SurfaceModel,
                                         chamber_irradiance, direct_irradiance, disc_points, face_geometry, group_faces,
-                                        led_illuminance, lobe_exponent, split_lens)
+                                        inside_mask, led_illuminance, lobe_exponent, split_lens)
 
 __all__ = [
     # transport
     "ChamberMesh", "LedArray", "ReceiverArray", "SurfaceModel", "PatchGrouping", "Irradiance", "lobe_exponent",
     "group_faces", "face_geometry", "chamber_irradiance", "direct_irradiance", "led_illuminance", "split_lens",
-    "disc_points",
+    "disc_points", "inside_mask",
     # rays
     "RayEngine", "RayHits", "NumpyEngine", "Open3DEngine", "make_engine", "ENGINES",
     # reference
     "McEstimate", "mc_indirect",
     # robot frame
-    "OpticsModel", "build_optics_model", "frame_irradiance",
+    "OpticsModel", "build_optics_model", "frame_irradiance", "FastOptics", "build_fast_optics",
+    "fast_frame_irradiance",
     # layouts
     "Param", "SensorMount", "ChamberSensors", "SensorLayout", "layout_path", "load_layout", "parse_layout",
     "randomize_layout", "ldr_model_from_layout", "surface_model", "chamber_sensors", "channel_names",

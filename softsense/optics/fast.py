@@ -75,7 +75,7 @@ def _body_frame(T: np.ndarray, p: np.ndarray) -> np.ndarray:
 
 
 def build_fast_optics(layout: SensorLayout, rest_meshes: Sequence[ChamberMesh], rest_poses: Mapping[str, np.ndarray],
-                      *, n_patches: int = 96, element_angle: float = 0.1, max_level: int = 3) -> FastOptics:
+                      *, n_patches: int = 128, element_angle: float = 0.35, max_level: int = 2) -> FastOptics:
     """Precompute a robot's fast optics from its layout and one (rest) frame.
 
     rest_meshes : one ChamberMesh per chamber (topology is fixed from here on);

@@ -35,6 +35,8 @@ class OpticsModel:
     geometry: str = "faces"
     engine: str = "open3d"
     bounce: bool = True
+    element_angle: float = 0.1
+    max_level: int = 4
 
     def with_layout(self, layout: SensorLayout) -> "OpticsModel":
         """Same topology and options, another (e.g. randomised) layout."""
@@ -45,12 +47,13 @@ class OpticsModel:
 
 def build_optics_model(layout: SensorLayout, rest_meshes: Sequence[ChamberMesh] | None = None, *,
                        n_patches: int | None = None, geometry: str | None = None, engine: str | None = None,
-                       bounce: bool | None = None) -> OpticsModel:
+                       bounce: bool | None = None, element_angle: float = 0.1, max_level: int = 4) -> OpticsModel:
     """Prepare the optics for a layout and the chambers' topology.
 
     rest_meshes : one ChamberMesh per chamber (any frame of the sequence; only its topology and
     rough shape matter: faces are clustered into ``n_patches`` visibility patches once). None =
-    per-face visibility (exact, more rays). Options default to the layout's ``[optics]``.
+    per-face visibility (exact, more rays). Options default to the layout's ``[optics]``;
+    element_angle (rad) and max_level drive the adaptive gather refinement (transport).
     """
     o = layout.options
     n_patches = o["n_patches"] if n_patches is None else int(n_patches)
@@ -62,7 +65,8 @@ def build_optics_model(layout: SensorLayout, rest_meshes: Sequence[ChamberMesh] 
             raise ConfigError(f"{len(rest_meshes)} meshes for {len(layout.chambers)} chambers")
         groupings = tuple(group_faces(m.vertices, m.faces, np.minimum(m.part, 1), n_patches) for m in rest_meshes)
     return OpticsModel(layout, groupings, o["geometry"] if geometry is None else geometry,
-                       o["engine"] if engine is None else engine, o["bounce"] if bounce is None else bounce)
+                       o["engine"] if engine is None else engine, o["bounce"] if bounce is None else bounce,
+                       float(element_angle), int(max_level))
 
 
 def frame_irradiance(model: OpticsModel, meshes: Sequence[ChamberMesh], body_poses: Mapping[str, np.ndarray],
@@ -90,7 +94,8 @@ def frame_irradiance(model: OpticsModel, meshes: Sequence[ChamberMesh], body_pos
         clamped.append(m)
         leds, rx = chamber_sensors(lay, ci, body_poses)
         leds, _ = split_lens(leds, lens_r, lay.options["lens_points"])
-        plans.append(plan_chamber(m, leds, rx, surf, model.groupings[ci], geometry=model.geometry, bounce=model.bounce))
+        plans.append(plan_chamber(m, leds, rx, surf, model.groupings[ci], geometry=model.geometry, bounce=model.bounce,
+                                  element_angle=model.element_angle, max_level=model.max_level))
     t1 = time.perf_counter()
     eng_spec = model.engine if engine is None else engine
     t_build = t_rays = 0.0

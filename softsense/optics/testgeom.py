@@ -110,16 +110,14 @@ def tube(radius: float, length: float, bend: float = 0.0, bend_dir: float = 0.0,
         else:
             rho = length / bend
             c = e_b * rho * (1 - np.cos(ang)) + np.array([0, 0, 1.0]) * rho * np.sin(ang)
-        tz = np.cos(ang) * np.array([0, 0, 1.0]) + np.sin(ang) * e_b
-        tb = np.cos(ang) * e_b - np.sin(ang) * np.array([0, 0, 1.0])
+        # rotation by ang about the bend-plane normal (no twist about z)
+        K_ = np.array([[0, -e_n[2], e_n[1]], [e_n[2], 0, -e_n[0]], [-e_n[1], e_n[0], 0]])
         T = np.eye(4)
-        T[:3, 0] = tb
-        T[:3, 1] = e_n
-        T[:3, 2] = tz
+        T[:3, :3] = np.eye(3) + np.sin(ang) * K_ + (1 - np.cos(ang)) * K_ @ K_
         T[:3, 3] = c + np.asarray(base, dtype=np.float64)
         poses.append(T)
     ring_r = radius + (corrugation * np.sin(np.pi * n_folds * s / length) if n_folds else 0.0 * s)
-    # local frame x' = tb, y' = e_n, so rotating x'->y' is counter-clockwise about the tangent
+    # ring points in each local frame (x', y' = first two columns): counter-clockwise about the tangent
     wall = np.array([[P[:3, 3] + r * (np.cos(p) * P[:3, 0] + np.sin(p) * P[:3, 1]) for i, (P, r) in enumerate(zip(poses, ring_r))]
                      for p in phi])  # (n_around, n_along + 1, 3)
     # swap to a (u = around, v = along) grid; normal (d/du x d/dv) points outward for ccw u

@@ -106,5 +106,6 @@ def test_study_ldrs_cli(files, tmp_path, capsys):
     assert cli.main(["study", "ldrs", str(data), "--model", "mvlr", "--out", str(out)]) == 0
     d = json.loads((out / "study.json").read_text())
     assert [r["n_channels"] for r in d["rows"]] == [1, 4, 12]
-    assert (out / "ldrs.png").is_file()
+    assert (out / "ldrs.png").is_file() and (out / "ldrs_hist.png").is_file()
+    assert "ldrs_hist.png" in (out / "study.md").read_text()
     assert cli.main(["study", "transfer", "--out", str(tmp_path / "t")]) == 2

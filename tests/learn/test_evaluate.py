@@ -123,3 +123,19 @@ def test_evaluate_channel_subset_and_mismatch(joint_dataset):
     with pytest.raises(LayoutMismatchError, match="channels"):
         evaluate_model((est, {"channels": ["LDR09", "LDR10", "LDR11", "LDR12"]}), ds, "test",
                        channels=sub)
+
+
+def test_to_dict_is_json_and_roundtrips_nan():
+    ctrl = np.zeros((1, 2, 2, 3))
+    ctrl[0, :, :, 0] = [[0, 0], [1, 1]]
+    ctrl[0, :, :, 1] = [[0, 1], [0, 1]]
+    uv = np.array([[0.5, 0.5], [0.0, 0.0]])
+    mk = np.array([[[0.5, 0.5, 0.001], [np.nan, np.nan, np.nan]]])
+    y = ctrl.reshape(1, -1)
+    r = evaluate_arrays(y, y, target_type="bezier", robot="membrane", grid=(2, 2), markers=mk, uv=uv,
+                        episode=np.array(["e0"]), t=np.array([0.25]))
+    d = r.to_dict()
+    text = json.dumps(d, allow_nan=False)  # strict JSON: NaN became null
+    back = EvaluationResult.from_dict(json.loads(text))
+    np.testing.assert_allclose(back.errors["surface_mm"], [[1.0, np.nan]])
+    assert back.summary["surface_mm"].n == 1 and back.grid == (2, 2) and list(back.episode) == ["e0"]

@@ -1,0 +1,120 @@
+"""Speed of the thin-shell membrane mechanics (prints JSON).
+
+Measures, for the default membrane mesh and for a 41 x 41-node sheet (20 cells per module):
+* cold solve (flat sheet -> 20 kPa in module 0), Newton iterations;
+* warm quasi-static frames along a smooth 100 Hz pressure trajectory, with and without the
+  factorisation cache: seconds per frame, iterations per frame, real-time factor at 100 Hz;
+* where the time goes at a typical state (one Hessian assembly, one factorisation, one
+  gradient evaluation);
+* solving at a lower rate and interpolating node positions in time (cubic): the marker error
+  against the 100 Hz solution.
+
+Usage: python bench/shell_speed.py [--frames 100] [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+
+import numpy as np
+from scipy.interpolate import CubicSpline
+
+from softsense.sim.membrane import MembraneInputs, load_membrane, membrane_marker_positions, membrane_rest_state, step
+from softsense.sim.shell import SolverCache, _factor, shell_energy
+
+RATE = 100.0
+
+
+def trajectory(n_frames: int, seed: int = 0) -> np.ndarray:
+    """(T, 4) Pa: smooth pressures 0..25 kPa, periods 1.5-4 s, random phases (fixed seed)."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(n_frames) / RATE
+    per = rng.uniform(1.5, 4.0, size=4)
+    ph = rng.uniform(0, 2 * np.pi, size=4)
+    return 12.5e3 * (1 - np.cos(2 * np.pi * t[:, None] / per + ph))
+
+
+def best_of(fn, k=5):
+    ts = []
+    for _ in range(k):
+        t0 = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+    return min(ts)
+
+
+def run_sequence(model, P, cache):
+    st = step(model, membrane_rest_state(model), MembraneInputs(P[0])).state
+    its, xs = [], [st.x]
+    t0 = time.perf_counter()
+    for k in range(1, len(P)):
+        r = step(model, st, MembraneInputs(P[k]), cache)
+        if not r.converged:
+            raise RuntimeError(f"frame {k} did not converge")
+        st = r.state
+        its.append(r.iterations)
+        xs.append(st.x)
+    dt = (time.perf_counter() - t0) / (len(P) - 1)
+    return dt, float(np.mean(its)), np.array(xs)
+
+
+def measure(cells: int, n_frames: int) -> dict:
+    model = load_membrane(overrides={"mesh": {"cells_per_module": cells}})
+    nx = len(model.grid)
+    out = {"cells_per_module": cells, "sheet_nodes": f"{nx}x{nx}", "free_dofs": int(model.shell.free.sum())}
+    rest = membrane_rest_state(model)
+    t0 = time.perf_counter()
+    r = step(model, rest, MembraneInputs(np.array([20e3, 0, 0, 0])))
+    out["cold_solve_s"] = time.perf_counter() - t0
+    out["cold_iterations"] = r.iterations
+    P = trajectory(n_frames)
+    for name, cache in (("warm_no_cache", None), ("warm_cache", SolverCache())):
+        dt, it, xs = run_sequence(model, P, cache)
+        out[name] = {"s_per_frame": dt, "iterations_per_frame": it, "real_time_factor_100Hz": (1 / RATE) / dt}
+    # breakdown at a typical state
+    x, p = xs[len(xs) // 2], P[len(xs) // 2]
+    out["breakdown_s"] = {
+        "energy_grad_hessian_assembly": best_of(lambda: shell_energy(model.shell, x, p, order=2)),
+        "energy_grad": best_of(lambda: shell_energy(model.shell, x, p, order=1)),
+    }
+    H = shell_energy(model.shell, x, p).hess
+    out["breakdown_s"]["factorisation_superlu"] = best_of(lambda: _factor(H))
+    # lower solve rates + cubic interpolation of node positions in time
+    mk = np.array([membrane_marker_positions(model, rest._replace(x=xi)) for xi in xs])
+    interp = {}
+    t = np.arange(len(xs)) / RATE
+    for sub in (2, 5, 10):
+        idx = np.arange(0, len(xs), sub)
+        if len(idx) < 4:
+            continue
+        cs = CubicSpline(t[idx], mk[idx], axis=0)
+        sel = t <= t[idx[-1]]
+        err = np.linalg.norm(cs(t[sel]) - mk[sel], axis=-1)
+        interp[f"{RATE / sub:g}Hz"] = {"max_marker_error_mm": float(err.max() * 1e3),
+                                        "rms_marker_error_mm": float(np.sqrt((err**2).mean()) * 1e3)}
+    out["lower_rate_cubic_interpolation"] = interp
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=100, help="frames per warm sequence (default mesh)")
+    ap.add_argument("--quick", action="store_true", help="short sequences")
+    a = ap.parse_args()
+    n = 20 if a.quick else a.frames
+    default = load_membrane().config["mesh"]["cells_per_module"]
+    res = {
+        "bench": "shell_speed",
+        "machine": platform.processor() or platform.machine(),
+        "trajectory": "4 modules, 0-25 kPa raised cosines, periods 1.5-4 s, 100 Hz",
+        "default_mesh": measure(default, n),
+        "mesh_41x41": measure(20, max(n // 3, 10)),
+    }
+    print(json.dumps(res, indent=2))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,324 @@
+"""Synthetic captures: simulator + light model + virtual Vicon -> the files a Vicon lab records.
+
+One episode runs, at the marker rate (100 Hz by default):
+
+1. an actuation sequence (``softsense.sim.actuation``: chamber pressures through the valve lag,
+   payload schedule, pushes; a different family for ``sequence="test"``);
+2. the quasi-static mechanics (joint: reduced 6-DOF model; membrane: thin-shell FEM), warm
+   started frame to frame; a frame that does not converge keeps its sensor samples but its
+   markers are written as gaps, so it never becomes a training label;
+3. the optics per frame: the deformed chamber meshes and the moving sensor bodies' poses ->
+   illuminance at the 12 LDR faces (``softsense.optics``);
+4. the LDR dynamics and electronics at the sensor rate (1000 Hz): illuminance is linearly
+   interpolated between mechanics frames, then conductance dynamics, divider, 10-bit ADC;
+5. the virtual Vicon (``softsense.sim.mocap``): the robot placed in the lab, marker noise, gaps.
+
+The result is a :class:`~softsense.capture.Capture` whose analog sample ``10 i`` coincides with
+marker frame ``i`` (what a Vicon Lock records), written as Nexus CSV (default) or C3D.
+
+Configuration is one nested tree, ``{"robot": <robot TOML>, "sensors": <sensor layout TOML>,
+"episode": {...}}``; ``--set robot.mechanics.cable_length_mm=70`` or ``--set
+sensors.led.intensity_cd.nominal=0.4`` override single values, and an unknown key is refused
+before any work. The sensor build (manufacturing spread of LEDs/LDRs drawn from the layout's
+ranges) is seeded by ``episode.sensor_build_seed``, so every episode of one run sees the same
+physical robot; the episode seed drives actuation, noise and placement.
+"""
+
+from __future__ import annotations
+
+import logging
+import tomllib
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from softsense import __version__
+from softsense.assets import load_robot_toml, marker_layout
+from softsense.capture.types import (ACTUATION_DEVICE, LOAD_DEVICE, SENSOR_DEVICE, Analogs, Capture,
+                                     Markers)
+from softsense.config import merge_overrides
+from softsense.errors import ConfigError
+from softsense.provenance import provenance
+
+__all__ = [
+    "EPISODE_DEFAULTS",
+    "SEQUENCES",
+    "EpisodeResult",
+    "make_config",
+    "simulate_episode",
+    "episode_seed",
+]
+
+log = logging.getLogger(__name__)
+
+SEQUENCES = ("train", "test")
+
+#: episode settings (file units: Hz, booleans, ints)
+EPISODE_DEFAULTS: dict[str, Any] = {
+    "marker_rate_hz": 100.0,
+    "sensor_rate_hz": 1000.0,
+    # the light model; false writes pressures only (no LDR channels)
+    "optics": True,
+    # draw the sensor build (per-unit LED/LDR spread, placement jitter) from the layout ranges
+    "randomize_sensors": True,
+    "sensor_build_seed": 0,
+}
+
+
+class EpisodeResult(NamedTuple):
+    """One simulated episode.
+
+    capture : the synthetic capture (markers in the lab frame, metres; LDR counts, pressures Pa)
+    markers_robot : (T, M, 3) float64, metres, robot frame, noise-free marker truth
+    converged : (T,) bool, mechanics converged at each marker frame
+    irradiance : (T, C) float64, lux at the LDR faces at the marker rate (empty without optics)
+    """
+
+    capture: Capture
+    markers_robot: np.ndarray
+    converged: np.ndarray
+    irradiance: np.ndarray
+
+
+def _layout_toml(robot: str) -> dict[str, Any]:
+    from softsense.optics.layout import layout_path
+
+    path = layout_path(robot)
+    with open(path, "rb") as fh:
+        return tomllib.load(fh)
+
+
+def _kind(robot_cfg: Mapping[str, Any]) -> str:
+    kind = robot_cfg.get("robot", {}).get("kind")
+    if kind not in ("joint", "membrane"):
+        raise ConfigError(f"robot kind {kind!r} is not simulated (expected joint or membrane)")
+    return kind
+
+
+def make_config(robot: str, overrides: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """The full, validated configuration tree of a robot with ``overrides`` applied.
+
+    Builds the mechanical, actuation, mocap and sensor models once so that every bad value
+    (unknown key, negative stiffness, pressure limit above the burst limit) is a ConfigError
+    here, before any work.
+    """
+    robot_cfg = load_robot_toml(robot)
+    kind = _kind(robot_cfg)
+    defaults = {"robot": robot_cfg, "sensors": _layout_toml(kind), "episode": dict(EPISODE_DEFAULTS)}
+    cfg = merge_overrides(defaults, overrides, where=f"{robot} config")
+    cfg["robot_name"] = str(robot)
+    _build(cfg)  # validation
+    return cfg
+
+
+class _Models(NamedTuple):
+    kind: str
+    mech: Any
+    actuation: Any
+    mocap: Any
+    layout: Any
+    layout_names: tuple[str, ...]
+
+
+def _build(cfg: Mapping[str, Any]) -> _Models:
+    from softsense.optics.layout import parse_layout, randomize_layout
+    from softsense.sim.actuation import load_actuation_config
+    from softsense.sim.mocap import load_mocap_config
+
+    robot_cfg = cfg["robot"]
+    kind = _kind(robot_cfg)
+    name = cfg["robot_name"]
+    if kind == "joint":
+        from softsense.sim.joint import load_joint
+
+        mech = load_joint(name, overrides=robot_cfg)
+    else:
+        from softsense.sim.membrane import load_membrane
+
+        mech = load_membrane(name, overrides=robot_cfg)
+    act = load_actuation_config(name, overrides=robot_cfg.get("actuation"))
+    moc = load_mocap_config(name, overrides=robot_cfg.get("mocap"))
+    layout = parse_layout(cfg["sensors"], f"{name} sensors")
+    ep = cfg["episode"]
+    if ep["randomize_sensors"]:
+        layout = randomize_layout(layout, np.random.default_rng(int(ep["sensor_build_seed"])))
+    if ep["sensor_rate_hz"] % ep["marker_rate_hz"] != 0:
+        raise ConfigError("episode.sensor_rate_hz must be an integer multiple of episode.marker_rate_hz")
+    if abs(moc.rate_hz - ep["marker_rate_hz"]) > 1e-9:
+        raise ConfigError(f"mocap rate {moc.rate_hz} Hz differs from episode.marker_rate_hz {ep['marker_rate_hz']}")
+    lay = marker_layout(robot_cfg)
+    return _Models(kind, mech, act, moc, layout, lay.names)
+
+
+def episode_seed(seed: int, episode: int, sequence: str) -> np.random.SeedSequence:
+    """The seed sequence of one episode: independent of how episodes are spread over workers."""
+    return np.random.SeedSequence([int(seed), int(episode), SEQUENCES.index(sequence)])
+
+
+class _JointSim:
+    n_chambers = 3
+
+    def __init__(self, model: Any):
+        from softsense.sim import joint as J
+        from softsense.sim.bellows import joint_chamber_meshes
+
+        self._J, self._meshes = J, joint_chamber_meshes
+        self.model = model
+        self.state = J.joint_rest_state(model)
+
+    def step(self, pressures: np.ndarray, payload: float, force: np.ndarray, force_point: np.ndarray) -> bool:
+        res = self._J.step(self.model, self.state, self._J.JointInputs(pressures, payload, force, force_point))
+        if res.converged:
+            self.state = res.state
+        return bool(res.converged)
+
+    def markers(self) -> np.ndarray:
+        return self._J.joint_marker_positions(self.model, self.state)
+
+    def meshes(self) -> list:
+        return self._meshes(self.model, self.state)
+
+    def poses(self) -> dict[str, np.ndarray]:
+        T = np.eye(4)
+        T[:3, :3] = self.state.R
+        T[:3, 3] = self.state.p
+        return {"top": T}
+
+
+class _MembraneSim:
+    n_chambers = 4
+
+    def __init__(self, model: Any):
+        from softsense.sim import membrane as Mb
+        from softsense.sim.shell import SolverCache
+
+        self._M = Mb
+        self.model = model
+        self.state = Mb.membrane_rest_state(model)
+        self.cache = SolverCache()
+        self._frame = Mb.membrane_frame_markers(model)
+
+    def step(self, pressures: np.ndarray, payload: float, force: np.ndarray, force_point: np.ndarray) -> bool:
+        res = self._M.step(self.model, self.state, self._M.MembraneInputs(pressures), self.cache)
+        if res.converged:
+            self.state = res.state
+        return bool(res.converged)
+
+    def markers(self) -> np.ndarray:
+        return np.concatenate([self._M.membrane_marker_positions(self.model, self.state), self._frame])
+
+    def meshes(self) -> list:
+        return self._M.membrane_chamber_meshes(self.model, self.state)
+
+    def poses(self) -> dict[str, np.ndarray]:
+        return {}
+
+
+def _optics_fn(layout: Any, sim: Any) -> Callable[[list, dict], np.ndarray]:
+    """A per-frame callable (meshes, body poses) -> (C,) lux, built on the rest frame."""
+    from softsense.optics.fast import build_fast_optics, fast_frame_irradiance
+
+    fo = build_fast_optics(layout, sim.meshes(), sim.poses())
+    return lambda meshes, poses: fast_frame_irradiance(fo, meshes, poses).total
+
+
+def _upsample(x: np.ndarray, k: int) -> np.ndarray:
+    """(T, n) at rate r -> (T k, n) at rate k r, linear between samples, held after the last."""
+    T = len(x)
+    pos = np.arange(T * k) / k
+    i0 = np.minimum(np.floor(pos).astype(np.int64), T - 1)
+    i1 = np.minimum(i0 + 1, T - 1)
+    w = (pos - i0)[:, None]
+    return x[i0] * (1 - w) + x[i1] * w
+
+
+def simulate_episode(robot: str = "joint", *, duration_s: float = 10.0, seed: int = 0, episode: int = 0,
+                     sequence: str = "train", overrides: Mapping[str, Any] | None = None,
+                     config: Mapping[str, Any] | None = None,
+                     progress: Callable[[int, int], None] | None = None) -> EpisodeResult:
+    """Simulate one episode and return it as a capture.
+
+    robot : asset name or TOML path; duration_s : robot time, seconds; seed, episode : the
+    episode's randomness comes from ``episode_seed(seed, episode, sequence)``; sequence :
+    ``"train"`` or ``"test"`` actuation family; overrides : nested overrides of the config tree
+    (ignored when ``config`` from :func:`make_config` is given); progress : called as
+    ``progress(frames_done, frames_total)``.
+    """
+    if sequence not in SEQUENCES:
+        raise ConfigError(f"unknown sequence {sequence!r}; expected one of {SEQUENCES}")
+    cfg = dict(config) if config is not None else make_config(robot, overrides)
+    models = _build(cfg)
+    ep = cfg["episode"]
+    rate = float(ep["marker_rate_hz"])
+    k = int(round(ep["sensor_rate_hz"] / rate))
+    ss = episode_seed(seed, episode, sequence)
+    s_act, s_moc, s_adc = (int(s.generate_state(1)[0]) for s in ss.spawn(3))
+
+    from softsense.sim.actuation import actuation_sequence
+    from softsense.sim.mocap import virtual_mocap
+
+    sim = _JointSim(models.mech) if models.kind == "joint" else _MembraneSim(models.mech)
+    act = actuation_sequence(models.actuation, sim.n_chambers, duration_s, rate, s_act, sequence=sequence)
+    T = len(act.times)
+    optics = _optics_fn(models.layout, sim) if ep["optics"] else None
+    n_markers = len(models.layout_names)
+    truth = np.empty((T, n_markers, 3))
+    converged = np.zeros(T, dtype=bool)
+    irr = np.empty((T, len(models.layout.channels))) if optics else np.empty((T, 0))
+    for i in range(T):
+        converged[i] = sim.step(act.pressures[i], float(act.payload_kg[i]), act.force[i], act.force_point)
+        truth[i] = sim.markers()
+        if optics is not None:
+            irr[i] = optics(sim.meshes(), sim.poses())
+        if progress is not None and (i % 50 == 0 or i == T - 1):
+            progress(i + 1, T)
+    n_bad = int((~converged).sum())
+    if n_bad:
+        log.warning("%s episode %d: %d of %d frames did not converge (written as marker gaps)",
+                    models.kind, episode, n_bad, T)
+
+    moc = virtual_mocap(truth, models.mocap, s_moc)
+    lab = moc.positions.copy()
+    lab[~converged] = np.nan
+
+    blocks = []
+    if optics is not None:
+        from softsense.optics.layout import ldr_model_from_layout
+        from softsense.optics.ldr import simulate_sensors
+
+        ldr = ldr_model_from_layout(models.layout)
+        # one extra mechanics sample (held) so the ADC stream covers every sub frame of the last frame
+        trace = simulate_sensors(ldr, np.concatenate([irr, irr[-1:]]), rate, rate * k, seed=s_adc)
+        counts = np.asarray(trace.counts[: T * k], dtype=np.float64)
+        chans = tuple(models.layout.channels)
+        blocks.append(Analogs(counts, chans, (SENSOR_DEVICE,) * len(chans), ("counts",) * len(chans), rate * k, 0.0))
+    pres = _upsample(act.pressures, k)
+    blocks.append(Analogs(pres, tuple(f"P{j + 1}" for j in range(sim.n_chambers)),
+                          (ACTUATION_DEVICE,) * sim.n_chambers, ("Pa",) * sim.n_chambers, rate * k, 0.0))
+    if models.kind == "joint":
+        loads = np.concatenate([act.payload_kg[:, None], act.force], axis=1)
+        blocks.append(Analogs(np.repeat(loads, k, axis=0), ("payload", "Fx", "Fy", "Fz"), (LOAD_DEVICE,) * 4,
+                              ("kg", "N", "N", "N"), rate * k, 0.0))
+    analogs = Analogs.concat(blocks)
+
+    lay = marker_layout(cfg["robot"])
+    markers = Markers(lab, lay.full_names(), rate, first_frame=1)
+    public_cfg = {key: cfg[key] for key in ("robot", "sensors", "episode")}
+    meta = {
+        "robot": models.kind,
+        "robot_name": cfg["robot_name"],
+        "layout_id": models.layout.layout_id if hasattr(models.layout, "layout_id") else cfg["sensors"]["layout"]["id"],
+        "seed": int(seed),
+        "episode": int(episode),
+        "sequence": sequence,
+        "duration_s": float(duration_s),
+        "nonconverged_frames": n_bad,
+        "robot_to_lab": moc.robot_to_lab.tolist(),
+        "softsense_version": __version__,
+        "provenance": provenance(tool="softsense.synth.simulate_episode", config=public_cfg, seed=int(seed),
+                                 episode=int(episode), sequence=sequence),
+    }
+    capture = Capture(markers=markers, analogs=analogs, metadata=meta)
+    return EpisodeResult(capture, truth, converged, irr)
