@@ -96,6 +96,21 @@ def measure(cells: int, n_frames: int) -> dict:
         interp[f"{RATE / sub:g}Hz"] = {"max_marker_error_mm": float(err.max() * 1e3),
                                         "rms_marker_error_mm": float(np.sqrt((err**2).mean()) * 1e3)}
     out["lower_rate_cubic_interpolation"] = interp
+    # response-table proposal, 1-D slice: module 0 swept 0..30 kPa (others 0); markers from a
+    # cubic spline through solves every `step` kPa, checked against direct solves in between
+    fine_p = np.arange(0.0, 30.01, 1.25) * 1e3
+    st, mks = rest, []
+    for pk in fine_p:
+        r = step(model, st, MembraneInputs(np.array([pk, 0, 0, 0])))
+        st = r.state
+        mks.append(membrane_marker_positions(model, st))
+    mks = np.array(mks)
+    table = {}
+    for every in (2, 4):  # 2.5 kPa and 5 kPa tables
+        cs = CubicSpline(fine_p[::every], mks[::every], axis=0)
+        err = np.linalg.norm(cs(fine_p) - mks, axis=-1)
+        table[f"{1.25 * every:g}kPa_grid"] = {"max_marker_error_mm": float(err.max() * 1e3)}
+    out["pressure_table_cubic_1d"] = table
     return out
 
 

@@ -31,6 +31,8 @@ from softsense.optics.rays import RayEngine, make_engine
 from softsense.optics.transport import (ChamberMesh, Irradiance, face_geometry, group_faces, split_lens,
                                         subdivision_points)
 
+# (the padded per-chamber face tables of the first version are gone: samples are flat)
+
 __all__ = ["FastOptics", "build_fast_optics", "fast_frame_irradiance"]
 
 _EPS = 1e-6
@@ -38,21 +40,24 @@ _EPS = 1e-6
 
 @dataclass(frozen=True, eq=False)
 class FastOptics:
-    """Precomputed static arrays of a robot for ``fast_frame_irradiance`` (C chambers, padded
-    sizes F faces, S samples, P patches, L LED points, K LDRs, Q face points, G gather points).
-    Positions are metres in the frame of the sensor's body; see build_fast_optics."""
+    """Precomputed static arrays of a robot for ``fast_frame_irradiance``.
+
+    Flat over all chambers: F faces, S gather samples, P patches. Sensors padded per chamber:
+    C chambers x L LED points, K LDRs, Q face points, G gather points. Sensor positions are
+    metres in the frame of the sensor's body (``bodies[led_body]``)."""
 
     n_vertices: tuple[int, ...]
-    faces: np.ndarray  # (C, F, 3) int64 global vertex ids (0 on padding)
-    face_patch: np.ndarray  # (C, F) int64, P on padding (a dropped bin)
-    s_face: np.ndarray  # (C, S) int64
-    s_bary: np.ndarray  # (C, S, 3) float64
-    s_frac: np.ndarray  # (C, S) float64 share of the face area (0 on padding)
-    s_patch: np.ndarray  # (C, S) int64
-    rep_face: np.ndarray  # (C, P) int64
-    s_rho: np.ndarray  # (C, S) albedo of each sample's face
-    s_f0: np.ndarray  # (C, S)
-    s_gloss: np.ndarray  # (C, S)
+    faces: np.ndarray  # (F, 3) int64 global vertex ids (chambers' vertices concatenated)
+    s_face: np.ndarray  # (S,) int64 global face of each sample
+    s_bary: np.ndarray  # (S, 3) float64 barycentric position
+    s_frac: np.ndarray  # (S,) float64 share of the face area
+    s_cham: np.ndarray  # (S,) int64 chamber
+    s_patch: np.ndarray  # (S,) int64 global patch
+    s_rho: np.ndarray  # (S,) albedo
+    s_f0: np.ndarray  # (S,) Schlick F0
+    s_gloss: np.ndarray  # (S,) Phong exponent
+    rep_face: np.ndarray  # (P,) int64 global face whose centroid is the patch's visibility point
+    p_cham: np.ndarray  # (P,) int64 chamber of each patch
     bodies: tuple[str, ...]
     led_body: np.ndarray  # (C, L) int64
     led_pos: np.ndarray  # (C, L, 3)
@@ -135,45 +140,40 @@ def build_fast_optics(layout: SensorLayout, rest_meshes: Sequence[ChamberMesh], 
                         lb=lb, lp=lp, ld=ld, i0=leds.i0_cd, lm=leds.lobe_m, lw=leds.lobe_w,
                         rb=rb, rp=rp, rn=rn, w=w))
         off += len(v)
-    F = max(len(d["f"]) for d in per)
-    S = max(len(d["sf"]) for d in per)
-    P = max(d["P"] for d in per)
     L = max(len(d["i0"]) for d in per)
     K = max(len(d["rb"]) for d in per)
     NL = max(d["lm"].shape[1] for d in per)
     Q = len(per[0]["w"])
-    faces = np.zeros((C, F, 3), np.int64)
-    face_patch = np.full((C, F), P, np.int64)
-    s_face = np.zeros((C, S), np.int64)
-    s_bary = np.zeros((C, S, 3))
-    s_frac = np.zeros((C, S))
-    s_patch = np.full((C, S), P, np.int64)
-    rep = np.zeros((C, P), np.int64)
-    p_rho, p_f0, p_g = np.zeros((C, S)), np.zeros((C, S)), np.zeros((C, S))
+    f_off = np.cumsum([0] + [len(d["f"]) for d in per])
+    p_off = np.cumsum([0] + [d["P"] for d in per])
+    faces = np.concatenate([d["f"] for d in per])
+    s_face = np.concatenate([d["sf"] + f_off[c] for c, d in enumerate(per)])
+    s_bary = np.concatenate([d["sb"] for d in per])
+    s_frac = np.concatenate([d["sw"] for d in per])
+    s_cham = np.concatenate([np.full(len(d["sf"]), c) for c, d in enumerate(per)])
+    s_patch = np.concatenate([d["fp"][d["sf"]] + p_off[c] for c, d in enumerate(per)])
+    s_part = np.concatenate([d["part"][d["sf"]] for d in per])
+    rep = np.concatenate([d["rep"] + f_off[c] for c, d in enumerate(per)])
+    p_cham = np.concatenate([np.full(d["P"], c) for c, d in enumerate(per)])
     led_body = np.zeros((C, L), np.int64)
     led_pos, led_dir = np.zeros((C, L, 3)), np.tile([0, 0, 1.0], (C, L, 1))
     led_i0, led_m, led_w = np.zeros((C, L)), np.zeros((C, L, NL)), np.zeros((C, L, NL))
     rx_body = np.zeros((C, K), np.int64)
     rx_pts, rx_nrm, rx_valid = np.zeros((C, K, Q, 3)), np.tile([0, 0, 1.0], (C, K, 1)), np.zeros((C, K), bool)
     for c, d in enumerate(per):
-        nf, ns, npch, nl, nk = len(d["f"]), len(d["sf"]), d["P"], len(d["i0"]), len(d["rb"])
-        faces[c, :nf] = d["f"]
-        face_patch[c, :nf] = d["fp"]
-        s_face[c, :ns], s_bary[c, :ns], s_frac[c, :ns] = d["sf"], d["sb"], d["sw"]
-        s_patch[c, :ns] = d["fp"][d["sf"]]
-        rep[c, :npch] = d["rep"]
-        pp = d["part"][d["sf"]]
-        p_rho[c, :ns], p_f0[c, :ns], p_g[c, :ns] = surf.albedo[pp], surf.f0[pp], surf.gloss[pp]
+        nl, nk = len(d["i0"]), len(d["rb"])
         led_body[c, :nl], led_pos[c, :nl], led_dir[c, :nl], led_i0[c, :nl] = d["lb"], d["lp"], d["ld"], d["i0"]
         led_m[c, :nl, : d["lm"].shape[1]], led_w[c, :nl, : d["lw"].shape[1]] = d["lm"], d["lw"]
         rx_body[c, :nk], rx_pts[c, :nk], rx_nrm[c, :nk], rx_valid[c, :nk] = d["rb"], d["rp"], d["rn"], True
-    return FastOptics(tuple(len(m.vertices) for m in rest_meshes), faces, face_patch, s_face, s_bary, s_frac, s_patch,
-                      rep, p_rho, p_f0, p_g, bodies, led_body, led_pos, led_dir, led_i0, led_m, led_w, rx_body, rx_pts,
-                      rx_nrm, rx_valid, per[0]["w"], int(layout.options["gather_points"]), layout)
+    return FastOptics(tuple(len(m.vertices) for m in rest_meshes), faces, s_face, s_bary, s_frac, s_cham, s_patch,
+                      surf.albedo[s_part], surf.f0[s_part], surf.gloss[s_part], rep, p_cham, bodies, led_body,
+                      led_pos, led_dir, led_i0, led_m, led_w, rx_body, rx_pts, rx_nrm, rx_valid, per[0]["w"],
+                      int(layout.options["gather_points"]), layout)
 
 
 def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return np.einsum("...k,...k->...", a, b)
+    """Dot product over the last axis (length 3), broadcasting."""
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
 
 
 def fast_frame_irradiance(fo: FastOptics, meshes: Sequence[ChamberMesh], body_poses: Mapping[str, np.ndarray], *,
@@ -202,116 +202,123 @@ def fast_frame_irradiance(fo: FastOptics, meshes: Sequence[ChamberMesh], body_po
     Tb = np.stack(poses)
     C, L = fo.led_i0.shape
     K, Q = fo.rx_valid.shape[1], len(fo.rx_w)
-    P = fo.rep_face.shape[1]
     G = fo.n_gather
+    KG = K * G
+    P = len(fo.rep_face)
     # ---- sensors in the robot frame
     Rl, tl = Tb[fo.led_body, :3, :3], Tb[fo.led_body, :3, 3]
-    lp = np.einsum("clij,clj->cli", Rl, fo.led_pos) + tl
+    lp = np.einsum("clij,clj->cli", Rl, fo.led_pos) + tl  # (C, L, 3)
     ld = np.einsum("clij,clj->cli", Rl, fo.led_dir)
     Rr, tr = Tb[fo.rx_body, :3, :3], Tb[fo.rx_body, :3, 3]
-    rp = np.einsum("ckij,ckqj->ckqi", Rr, fo.rx_pts) + tr[:, :, None, :]
+    rp = np.einsum("ckij,ckqj->ckqi", Rr, fo.rx_pts) + tr[:, :, None, :]  # (C, K, Q, 3)
     rn = np.einsum("ckij,ckj->cki", Rr, fo.rx_nrm)
-    # ---- geometry
-    tri = V[fo.faces]  # (C, F, 3, 3)
-    avec = -0.5 * np.cross(tri[:, :, 1] - tri[:, :, 0], tri[:, :, 2] - tri[:, :, 0])  # inward area vectors
+    gp = rp[:, :, :G].reshape(C, KG, 3)
+    gn = np.repeat(rn, G, axis=1)
+    g_ok = np.repeat(fo.rx_valid, G, axis=1)  # (C, KG)
+    # ---- geometry of the samples (flat over chambers)
+    tri = V[fo.faces]  # (F, 3, 3)
+    avec = -0.5 * np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # inward area vectors
     area = np.sqrt(_dot(avec, avec))
-    cen = tri.mean(axis=2)
-    ci = np.arange(C)[:, None]
-    sp = np.einsum("csj,csjk->csk", fo.s_bary, tri[ci, fo.s_face])  # (C, S, 3)
-    s_area = area[ci, fo.s_face] * fo.s_frac
-    s_n = avec[ci, fo.s_face] / np.maximum(area[ci, fo.s_face], 1e-300)[..., None]
-    vis_pt = cen[ci, fo.rep_face]  # (C, P, 3) a surface point per patch
-    nb = P + 1
-    S = sp.shape[1]
+    ts = tri[fo.s_face]  # (S, 3, 3)
+    sp = np.einsum("sj,sjk->sk", fo.s_bary, ts)
+    a_s = area[fo.s_face]
+    s_area = a_s * fo.s_frac
+    s_n = avec[fo.s_face] / np.maximum(a_s, 1e-300)[:, None]
+    sc = fo.s_cham
 
-    def lobe(cos_t: np.ndarray) -> np.ndarray:  # (C, L, ...) cd
+    def lobe(cos_t: np.ndarray, cham: np.ndarray | slice) -> np.ndarray:  # (N, L) cd
         c = np.clip(cos_t, 0.0, 1.0)
-        ex = (slice(None), slice(None)) + (None,) * (c.ndim - 2)
         out = np.zeros_like(c)
         for j in range(fo.led_m.shape[2]):
-            out += fo.led_w[:, :, j][ex] * c ** fo.led_m[:, :, j][ex]
-        return out * fo.led_i0[ex]
+            out += fo.led_w[cham, :, j] * c ** fo.led_m[cham, :, j]
+        return out * fo.led_i0[cham]
 
-    def any_per_patch(mask: np.ndarray) -> np.ndarray:  # (C, X, S) bool -> (C, X, P) bool
-        X = mask.shape[1]
-        idx = (np.arange(C)[:, None, None] * X + np.arange(X)[None, :, None]) * nb + fo.s_patch[:, None, :]
-        cnt = np.bincount(idx.ravel(), weights=mask.ravel(), minlength=C * X * nb)
-        return cnt.reshape(C, X, nb)[:, :, :P] > 0
-
-    # ---- LED -> sample illuminance (C, L, S)
-    d = sp[:, None] - lp[:, :, None]
+    # ---- LED -> sample illuminance (S, L) and sample -> gather-point kernel (S, KG)
+    d = sp[:, None, :] - lp[sc]  # (S, L, 3)
     r2 = _dot(d, d)
     r = np.sqrt(r2)
-    e_ls = lobe(_dot(d, ld[:, :, None]) / r) * np.clip(-_dot(d, s_n[:, None]) / r, 0.0, None) / r2
-    # ---- sample -> gather point kernel cos cos A / r^2 (C, KG, S)
-    gp = rp[:, :, :G].reshape(C, K * G, 3)
-    gn = np.repeat(rn, G, axis=1)
-    dg = sp[:, None] - gp[:, :, None]
+    e_ls = lobe(_dot(d, ld[sc]) / r, sc) * np.clip(-_dot(d, s_n[:, None, :]) / r, 0.0, None) / r2
+    dg = sp[:, None, :] - gp[sc]  # (S, KG, 3)
     rg2 = _dot(dg, dg)
     rg = np.sqrt(rg2)
     ug = dg / rg[..., None]
-    kern = (np.clip(_dot(ug, gn[:, :, None]), 0, None) * np.clip(-_dot(ug, s_n[:, None]), 0, None)
-            * s_area[:, None] / rg2) * fo.rx_valid.repeat(G, axis=1)[..., None]
+    kern = (np.clip(_dot(ug, gn[sc]), 0, None) * np.clip(-_dot(ug, s_n[:, None, :]), 0, None)
+            * (s_area / 1.0)[:, None] / rg2) * g_ok[sc]
+    # only samples that both receive light and are seen
+    act = (e_ls > 0).any(axis=1) & (kern > 0).any(axis=1)
+    ia = np.flatnonzero(act)
+    e_ls, kern, sca, spa = e_ls[ia], kern[ia], sc[ia], fo.s_patch[ia]
     # ---- direct (C, L, K*Q)
     qp = rp.reshape(C, K * Q, 3)
     qn = np.repeat(rn, Q, axis=1)
     dd = qp[:, None] - lp[:, :, None]
     rd2 = _dot(dd, dd)
     rd = np.sqrt(rd2)
-    e_dir = lobe(_dot(dd, ld[:, :, None]) / rd) * np.clip(-_dot(dd, qn[:, None]) / rd, 0, None) / rd2
-    e_dir = e_dir * np.repeat(fo.rx_valid, Q, axis=1)[:, None]
-    # ---- rays: only where a patch both receives light and is seen
-    need_lp = any_per_patch(e_ls > 0)
-    need_gp = any_per_patch(kern > 0)
-    both = need_lp.any(axis=1) & need_gp.any(axis=1)  # (C, P)
-    need_lp &= both[:, None]
-    need_gp &= both[:, None]
+    cos_td = _dot(dd, ld[:, :, None]) / rd
+    e_dir = np.zeros((C, L, K * Q))
+    for j in range(fo.led_m.shape[2]):
+        e_dir += fo.led_w[:, :, j, None] * np.clip(cos_td, 0, 1) ** fo.led_m[:, :, j, None]
+    e_dir *= fo.led_i0[:, :, None] * np.clip(-_dot(dd, qn[:, None]) / rd, 0, None) / rd2
+    e_dir *= np.repeat(fo.rx_valid, Q, axis=1)[:, None]
+    # ---- rays: one per (LED, patch) and (gather point, patch) that carries light
+    need_lp = np.bincount((spa[:, None] * L + np.arange(L)).ravel(), weights=(e_ls > 0).ravel(),
+                          minlength=P * L).reshape(P, L) > 0
+    need_gp = np.bincount((spa[:, None] * KG + np.arange(KG)).ravel(), weights=(kern > 0).ravel(),
+                          minlength=P * KG).reshape(P, KG) > 0
+    vis_pt = V[fo.faces[fo.rep_face]].mean(axis=1)  # (P, 3) a surface point per patch
     i_d = np.nonzero(e_dir > 0)
     i_l = np.nonzero(need_lp)
     i_g = np.nonzero(need_gp)
     o1, t1 = lp[i_d[0], i_d[1]], qp[i_d[0], i_d[2]]
-    o2, t2 = lp[i_l[0], i_l[1]], vis_pt[i_l[0], i_l[2]]
-    o3, t3 = gp[i_g[0], i_g[1]], vis_pt[i_g[0], i_g[2]]
+    o2, t2 = lp[fo.p_cham[i_l[0]], i_l[1]], vis_pt[i_l[0]]
+    o3, t3 = gp[fo.p_cham[i_g[0]], i_g[1]], vis_pt[i_g[0]]
     org = np.concatenate([o1, o2, o3])
     seg = np.concatenate([t1, t2, t3]) - org
     sl = np.sqrt(_dot(seg, seg))
     u = seg / np.maximum(sl, 1e-300)[:, None]
-    tmax = np.where(np.arange(len(sl)) < len(o1), sl - 2 * _EPS, sl * (1 - 1e-6) - 2 * _EPS)
+    n1, n2 = len(o1), len(o2)
+    tmax = sl * (1 - 1e-6) - 2 * _EPS
+    tmax[:n1] = sl[:n1] - 2 * _EPS
     tmax = np.maximum(tmax, 0.0)
     t1_ = time.perf_counter()
     eng = make_engine(engine)
-    eng.build(V, fo.faces.reshape(-1, 3)[area.reshape(-1) > 0])
+    eng.build(V, fo.faces)
     t2_ = time.perf_counter()
     occ = eng.occluded(org + u * _EPS, u, tmax) if len(org) else np.zeros(0, bool)
     t3_ = time.perf_counter()
     vis = ~occ
-    n1, n2 = len(o1), len(o2)
     Vd = np.zeros(e_dir.shape)
     Vd[i_d] = vis[:n1]
-    Vl = np.zeros((C, L, nb))
+    Vl = np.zeros((P, L))
     Vl[i_l] = vis[n1:n1 + n2]
-    Vg = np.zeros((C, K * G, nb))
+    Vg = np.zeros((P, KG))
     Vg[i_g] = vis[n1 + n2:]
-    sidx = np.broadcast_to(fo.s_patch[:, None, :], e_ls.shape)
-    el = e_ls * np.take_along_axis(Vl, sidx, axis=2)  # (C, L, S) lux with visibility
-    kv = kern * np.take_along_axis(Vg, np.broadcast_to(fo.s_patch[:, None, :], kern.shape), axis=2)
+    el = e_ls * Vl[spa]  # (A, L) lux with visibility
+    kv = kern * Vg[spa]  # (A, KG)
     direct = ((e_dir * Vd).sum(axis=1).reshape(C, K, Q) * fo.rx_w).sum(axis=2)
     gw = fo.rx_w[:G] / fo.rx_w[:G].sum()
-    diff_g = np.einsum("cgs,cs->cg", kv, fo.s_rho / np.pi * el.sum(axis=1))
+    rho_a = fo.s_rho[ia]
+    gidx = (sca[:, None] * KG + np.arange(KG)).ravel()
+    diff_g = np.bincount(gidx, weights=(kv * (rho_a / np.pi * el.sum(axis=1))[:, None]).ravel(), minlength=C * KG)
     diffuse = (diff_g.reshape(C, K, G) * gw).sum(axis=2)
     specular = np.zeros((C, K))
-    if np.any(fo.s_f0 > 0):
-        w_in = -d / r[..., None]  # sample -> LED (C, L, S, 3)
-        cos_i = np.clip(_dot(w_in, s_n[:, None]), 0, 1)
-        refl = 2 * cos_i[..., None] * s_n[:, None] - w_in
-        cos_a = np.clip(np.einsum("clsk,cgsk->clgs", refl, -ug), 0, 1)
-        fres = fo.s_f0[:, None] + (1 - fo.s_f0[:, None]) * (1 - cos_i) ** 5
-        lob = (fo.s_gloss[:, None, None] + 2) / (2 * np.pi) * cos_a ** fo.s_gloss[:, None, None]
-        s_g = np.einsum("clgs,cls,cgs->cg", lob, fres * el, kv)
-        specular = (s_g.reshape(C, K, G) * gw).sum(axis=2)
+    f0_a = fo.s_f0[ia]
+    if np.any(f0_a > 0):
+        n_a = s_n[ia]
+        w_in = -d[ia] / r[ia][..., None]  # sample -> LED (A, L, 3)
+        cos_i = np.clip(_dot(w_in, n_a[:, None, :]), 0, 1)
+        refl = 2 * cos_i[..., None] * n_a[:, None, :] - w_in
+        cos_a = np.clip(np.matmul(refl, -ug[ia].transpose(0, 2, 1)), 0, 1)  # (A, L, KG)
+        g_a = fo.s_gloss[ia][:, None, None]
+        fres = f0_a[:, None] + (1 - f0_a[:, None]) * (1 - cos_i) ** 5
+        lob = (g_a + 2) / (2 * np.pi) * cos_a ** g_a
+        s_g = np.matmul((fres * el)[:, None, :], lob)[:, 0, :] * kv  # (A, KG)
+        spec_g = np.bincount(gidx, weights=s_g.ravel(), minlength=C * KG)
+        specular = (spec_g.reshape(C, K, G) * gw).sum(axis=2)
     m = fo.rx_valid
     out = Irradiance((direct + diffuse + specular)[m], direct[m], diffuse[m], specular[m])
     if timings is not None:
         t4_ = time.perf_counter()
-        timings.update(plan=t1_ - t0, rebuild=t2_ - t1_, rays=t3_ - t2_, gather=t4_ - t3_, n_rays=len(org), n_samples=S)
+        timings.update(plan=t1_ - t0, rebuild=t2_ - t1_, rays=t3_ - t2_, gather=t4_ - t3_, n_rays=len(org),
+                       n_samples=len(fo.s_face), n_active=len(ia))
     return out

@@ -150,7 +150,7 @@ _SCHEMA: dict[str, dict[str, tuple]] = {
     "limits": {"burst_pressure_kpa": ("pos",), "min_pressure_kpa": ("any",)},
     "solver": {"rtol_force": ("pos",), "max_iter": ("int", 1, 10000), "max_substeps": ("int", 1, 1024)},
 }
-_PASSTHROUGH = ("robot", "markers")
+_PASSTHROUGH = ("robot", "markers", "actuation", "mocap")  # read by softsense.sim.actuation / mocap
 
 
 def _merge(base: dict, over: dict, where: str = "") -> dict:
