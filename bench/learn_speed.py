@@ -45,24 +45,38 @@ INFO = {"robot": "joint", "channels": [f"LDR{i:02d}" for i in range(1, 13)], "se
 
 
 def _percentiles(fn, x_list, calls: int, warmup: int) -> dict:
+    """Wall-clock and thread-CPU-time percentiles (ms) of ``fn`` over ``calls`` calls.
+
+    The CPU-time figures exclude time the thread was preempted (on this shared 2-core machine
+    a preemption costs one ~4 ms scheduler slice, which lands in the wall-clock p99 whenever more
+    than 1 % of calls are hit); they include the ~1 us cost of reading the CPU clock.
+    """
     for i in range(warmup):
         fn(x_list[i % len(x_list)])
-    t = np.empty(calls)
-    clock = time.perf_counter_ns
+    wall = np.empty(calls)
+    cpu = np.empty(calls)
+    clock, cclock = time.perf_counter_ns, time.thread_time_ns
     for i in range(calls):
         x = x_list[i % len(x_list)]
+        c0 = cclock()
         t0 = clock()
         fn(x)
-        t[i] = clock() - t0
-    t /= 1e6  # ms
-    return {"p50_ms": float(np.percentile(t, 50)), "p99_ms": float(np.percentile(t, 99)),
-            "mean_ms": float(t.mean())}
+        t1 = clock()
+        c1 = cclock()
+        wall[i] = t1 - t0
+        cpu[i] = c1 - c0
+    wall /= 1e6
+    cpu /= 1e6
+    return {"p50_ms": float(np.percentile(wall, 50)), "p99_ms": float(np.percentile(wall, 99)),
+            "mean_ms": float(wall.mean()), "cpu_p50_ms": float(np.percentile(cpu, 50)),
+            "cpu_p99_ms": float(np.percentile(cpu, 99))}
 
 
 def _best(runs: list[dict]) -> dict:
     best = min(runs, key=lambda r: r["p99_ms"])
     return {**{k: round(v, 5) for k, v in best.items()},
-            "p99_ms_all_runs": [round(r["p99_ms"], 5) for r in runs]}
+            "p99_ms_all_runs": [round(r["p99_ms"], 5) for r in runs],
+            "cpu_p99_ms_best": round(min(r["cpu_p99_ms"] for r in runs), 5)}
 
 
 def bench_latency(calls: int, repeats: int) -> dict:
@@ -123,6 +137,9 @@ def bench_train(n_train: int, n_val: int, epochs: int, full: bool, threads: int)
                                                                  progress=cb)
     total = time.perf_counter() - t0
     per_epoch = float(np.median(times))
+    te = synthetic_problem(2000, seed=3)
+    err = est.predict(te.X) - te.Y
+    r = np.sqrt(((err / te.Y.std(0)) ** 2).mean(0))
     res = {
         "n_train": n_train, "n_val": n_val, "window": 10, "channels": 12, "threads": threads,
         "hyperparameters": {k: v for k, v in est.get_params().items()},
@@ -130,6 +147,10 @@ def bench_train(n_train: int, n_val: int, epochs: int, full: bool, threads: int)
         "fit_s": round(total, 2), "data_generation_s": round(t_data, 2),
         "epochs_run": est.n_epochs_, "best_epoch": est.best_epoch_,
         "final_val_loss": est.history_[-1]["val_loss"],
+        "test_rel_rmse_max": round(float(r.max()), 4), "test_rel_rmse_rms": round(float(np.sqrt((r ** 2).mean())), 4),
+        "test_rot_rmse": round(float(np.sqrt((err[:, :9] ** 2).mean())), 5),
+        "test_trans_rmse_mm": round(1e3 * float(np.sqrt((err[:, 9:] ** 2).mean())), 4),
+        "note": "epoch_s[0] includes fit set-up (checks, normalisation, data fingerprint)",
     }
     if not full:
         res["extrapolated_full_run_s"] = round(per_epoch * max_epochs, 1)

@@ -4,7 +4,8 @@ joint: 3 bellows scenes x 4 LDRs (corrugated constant-curvature tubes); membrane
 scenes x 3 LDRs (domes over 70 x 70 mm floors). For each: the fast vectorised path split into
 plan (sensor placement + geometry + ray set-up), rebuild (Open3D BVH, eager), rays (one
 occlusion query) and gather; the per-chamber reference path; a table lookup; and the error of
-the fast path and of the table against the reference. Goal: <= 2 ms per frame for 12 LDRs.
+the fast path and of the table against the reference; then the fast path on the simulator's
+own rest meshes (with and without the bounce). Goal: <= 2 ms per frame for 12 LDRs.
 Numbers are noisy on a shared machine: report the best of several runs.
 
     .venv/bin/python bench/optics_speed.py [--repeat 7] [--quick]
@@ -72,7 +73,7 @@ def robot_case(robot, repeat, quick):
         test = None
     meshes, poses = frame(coords)
     out = {"chambers": len(meshes), "faces_per_chamber": int(len(meshes[0].faces)), "ldrs": 12}
-    settings = {"n_patches": 128, "element_angle": 0.35, "max_level": 2}
+    settings = {"n_patches": lay.options["n_patches"], "element_angle": 0.35, "max_level": 2}
     t_build, fo = best_of(lambda: build_fast_optics(lay, rest_m, rest_p, **settings), 1)
     out["fast"] = {"settings": settings, "setup_ms": round(t_build * 1e3, 1), "per_frame_ms": split_best(fo, meshes, poses, repeat)}
     ref_model = build_optics_model(lay, None)  # per-face visibility, element_angle 0.1 rad, max level 4
@@ -107,6 +108,36 @@ def robot_case(robot, repeat, quick):
     return out
 
 
+def sim_case(repeat):
+    """The same on the simulator's rest-frame chamber meshes, when softsense.sim is importable."""
+    try:
+        from softsense.sim import joint as J, membrane as M
+        from softsense.sim.bellows import joint_chamber_meshes
+        jm = J.load_joint("joint")
+        js = J.joint_rest_state(jm)
+        mm = M.load_membrane("membrane")
+    except Exception as exc:  # noqa: BLE001
+        return {"skipped": repr(exc)}
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = js.R, js.p
+    cases = {"joint": (joint_chamber_meshes(jm, js), {"top": T}),
+             "membrane": (M.membrane_chamber_meshes(mm, M.membrane_rest_state(mm)), {})}
+    out = {}
+    for robot, (meshes, poses) in cases.items():
+        lay = load_layout(robot)
+        res = {"faces_per_chamber": int(len(meshes[0].faces))}
+        for label, bounce in (("direct+bounce", True), ("direct_only", False)):
+            fo = build_fast_optics(lay, meshes, poses, bounce=bounce)
+            res[label] = split_best(fo, meshes, poses, repeat)
+        ref = frame_irradiance(build_optics_model(lay, None), meshes, poses)
+        e = fast_frame_irradiance(build_fast_optics(lay, meshes, poses), meshes, poses)
+        res["fast_vs_reference_max_rel_err"] = round(float(np.max(np.abs(e.total / ref.total - 1))), 4)
+        res["indirect_share_mean"] = round(float(np.mean((ref.diffuse + ref.specular) / ref.total)), 4)
+        res["lux_mean"] = round(float(ref.total.mean()), 2)
+        out[robot] = res
+    return out
+
+
 def rebuild_cost(repeat):
     """Open3D has no vertex-update API: a deformed mesh is a rebuild. Cost vs triangle count."""
     res = {}
@@ -127,6 +158,7 @@ def main():
            "goal_ms_per_frame": 2.0, "open3d_rebuild_ms_by_triangles": rebuild_cost(a.repeat)}
     for robot in ("joint", "membrane"):
         out[robot] = robot_case(robot, a.repeat, a.quick)
+    out["simulator_meshes"] = sim_case(a.repeat)
     print(json.dumps(out, indent=1))
 
 

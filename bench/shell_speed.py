@@ -95,6 +95,10 @@ def measure(cells: int, n_frames: int) -> dict:
         err = np.linalg.norm(cs(t[sel]) - mk[sel], axis=-1)
         interp[f"{RATE / sub:g}Hz"] = {"max_marker_error_mm": float(err.max() * 1e3),
                                         "rms_marker_error_mm": float(np.sqrt((err**2).mean()) * 1e3)}
+    # cost of solving at 20 Hz (every 5th frame, larger steps), per 100 Hz frame after interpolation
+    dt20, it20, _ = run_sequence(model, P[::5], SolverCache()) if len(P) >= 20 else (np.nan, np.nan, None)
+    interp["solve_at_20Hz"] = {"s_per_solve": dt20, "iterations_per_solve": it20,
+                               "real_time_factor_100Hz_labels": (5 / RATE) / dt20}
     out["lower_rate_cubic_interpolation"] = interp
     # response-table proposal, 1-D slice: module 0 swept 0..30 kPa (others 0); markers from a
     # cubic spline through solves every `step` kPa, checked against direct solves in between

@@ -282,8 +282,9 @@ def configure_study(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--simulate", action="store_true",
                    help="generate both with softsense.synth: a nominal robot and a shifted 'real' one")
     p.add_argument("--robot", default="joint", help="robot for --simulate (joint | membrane)")
-    p.add_argument("--episodes", type=int, default=4, help="--simulate: training episodes per robot (default 4)")
-    p.add_argument("--duration", type=float, default=20.0, help="--simulate: seconds per episode (default 20)")
+    p.add_argument("--episodes", type=int, default=3, help="--simulate: training episodes per robot (default 3)")
+    p.add_argument("--duration", type=float, default=10.0,
+                   help="--simulate: seconds per episode (default 10; ~4 s of computing per simulated second)")
     p.add_argument("--fractions", nargs="+", type=float, default=[0.01, 0.05, 0.2, 1.0])
     p.add_argument("--strategies", nargs="+", default=["adapter", "heads", "full"],
                    choices=("full", "heads", "adapter"))

@@ -35,7 +35,7 @@ from softsense.capture.dataset import Dataset
 from softsense.errors import ConfigError, LayoutMismatchError
 from softsense.learn.data import (as_dataset, build_dataset, ldr_subsets, parse_grid, select_channels,
                                   split_arrays, thin_indices)
-from softsense.learn.evaluate import HEADLINE, EvaluationResult, evaluate_model
+from softsense.learn.evaluate import EvaluationResult, evaluate_model
 from softsense.provenance import provenance
 
 __all__ = [
@@ -418,7 +418,25 @@ def study_transfer(sim: Any, real: Any, *, fractions: Sequence[float] = (0.01, 0
 
 #: default "reality": a second build of the robot with shifted parameters, as
 #: ``softsense.synth.simulate_episode(..., overrides=...)`` overrides (keys of the robot config)
-REALITY_GAP: dict[str, dict[str, Any]] = {"joint": {}, "membrane": {}}
+#: ``episode.sensor_build_seed`` draws a new per-unit sensor spread (a second build); the LED
+#: intensity, LDR R10 and gamma ranges are shifted (+20 %, +20 %, +0.04), the electronics are
+#: noisier, the placement jitter is doubled, and the body is ~20 % (joint) / ~14 % (membrane)
+#: stiffer.
+_SENSOR_GAP: dict[str, Any] = {
+    "ldr": {"r10_kohm": {"nominal": 18.0, "range": [12.0, 24.0]},
+            "gamma": {"nominal": 0.69, "range": [0.64, 0.74]}},
+    "electronics": {"noise_lsb": {"nominal": 1.1, "range": [0.8, 1.4]}},
+    "placement": {"position_jitter_mm": 1.0, "normal_jitter_deg": 5.0},
+}
+REALITY_GAP: dict[str, dict[str, Any]] = {
+    "joint": {"episode": {"sensor_build_seed": 7},
+              "robot": {"mechanics": {"laws": {"axial_stiffness_N_per_mm": 2.4,
+                                               "bending_stiffness_Nmm_per_deg": 1.2}}},
+              "sensors": {**_SENSOR_GAP, "led": {"intensity_cd": {"nominal": 0.36, "range": [0.27, 0.45]}}}},
+    "membrane": {"episode": {"sensor_build_seed": 7},
+                 "robot": {"material": {"c10_kpa": 125.0}},
+                 "sensors": {**_SENSOR_GAP, "led": {"intensity_cd": {"nominal": 1.2, "range": [0.9, 1.5]}}}},
+}
 
 
 def simulated_transfer_datasets(robot: str = "joint", *, episodes: int = 4, duration_s: float = 20.0,
@@ -428,9 +446,10 @@ def simulated_transfer_datasets(robot: str = "joint", *, episodes: int = 4, dura
     """A simulated and a "real" dataset of one robot, for :func:`study_transfer`.
 
     Both come from :func:`softsense.synth.simulate_episode`: ``episodes`` training episodes of
-    the nominal robot (seeds ``seed + k``) plus one test episode (``sequence="test"``), and the
-    same for the shifted robot (``overrides``, default :data:`REALITY_GAP`, seeds
-    ``seed + 1000 + k``), each ``duration_s`` seconds.
+    the nominal robot (seed ``seed``, episodes ``0..episodes-1``) plus one test episode
+    (``sequence="test"``), and the same for the shifted robot (``overrides``, default
+    :data:`REALITY_GAP`, seed ``seed + 1000``), each ``duration_s`` seconds. Slow: about four
+    seconds of computing per simulated second on one core.
     """
     try:
         from softsense.synth import simulate_episode
@@ -439,9 +458,10 @@ def simulated_transfer_datasets(robot: str = "joint", *, episodes: int = 4, dura
     gap = dict(REALITY_GAP.get(robot, {}) if overrides is None else overrides)
     out = []
     for base, ov in ((seed, None), (seed + 1000, gap or None)):
-        caps = [simulate_episode(robot, duration_s=duration_s, seed=base + k, sequence="train", overrides=ov)
-                for k in range(int(episodes))]
-        test = [simulate_episode(robot, duration_s=duration_s, seed=base + 500, sequence="test", overrides=ov)]
+        caps = [simulate_episode(robot, duration_s=duration_s, seed=base, episode=k, sequence="train",
+                                 overrides=ov).capture for k in range(int(episodes))]
+        test = [simulate_episode(robot, duration_s=duration_s, seed=base, episode=0, sequence="test",
+                                 overrides=ov).capture]
         info, eps, _ = build_dataset(caps, robot=robot, grid=grid, window=window, test=test,
                                      val_fraction=val_fraction, seed=seed)
         out.append(Dataset(info, tuple(eps), f"<simulated {robot}{' (shifted)' if ov else ''}>"))

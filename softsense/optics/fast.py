@@ -1,20 +1,16 @@
 """Fast per-frame optics: all chambers of a robot in one vectorised pass.
 
-Same physics as ``transport`` (direct term with visibility, first diffuse + glossy bounce),
-organised for speed:
+Same model as ``transport`` (direct term with visibility, first diffuse + glossy bounce), with
+everything that depends only on topology and layout precomputed once (``build_fast_optics``):
+the patch clustering, a static set of gather samples per face (split by the same
+``element_angle`` rule as ``transport``'s ``subdiv="auto"``, but with levels fixed at the rest
+frame), sensor positions in their body frames, LED lobes. Per frame: sample geometry, LED ->
+sample illuminance and sample -> LDR kernel flat over all chambers (samples that neither
+receive nor send light are dropped), one visibility ray per (LED, patch) and (LDR, patch),
+one ray-engine build and one occlusion query for the whole robot.
 
-* everything that depends only on topology and the layout is precomputed once
-  (``build_fast_optics``): padded per-chamber face tables, patch clustering, a static set of
-  LED-side sample points per face (faces near a source are split, the levels fixed from the
-  rest shape), sensor positions in their body frames, LED lobes;
-* per frame: LED -> sample-point illuminance (exact per sample), summed into per-patch
-  *flux* (energy is conserved however coarse the patches), then the patch -> LDR gather with
-  the patch's area vector (projected area), visibility per patch, all chambers stacked
-  (C, ...) in padded arrays; one ray-engine build and one occlusion query for the frame.
-
-Compared with ``transport.chamber_irradiance(geometry="faces")`` the approximation is the
-patch-level gather kernel and specular lobe (distances and angles from patch centroids);
-its error is measured in tests and reported by bench/optics_speed.py.
+At the rest frame it equals ``frame_irradiance`` with the same settings (tested); under
+deformation the static refinement differs slightly from the per-frame adaptive one.
 """
 
 from __future__ import annotations
@@ -30,8 +26,6 @@ from softsense.optics.layout import SensorLayout, chamber_sensors, surface_model
 from softsense.optics.rays import RayEngine, make_engine
 from softsense.optics.transport import (ChamberMesh, Irradiance, face_geometry, group_faces, split_lens,
                                         subdivision_points)
-
-# (the padded per-chamber face tables of the first version are gone: samples are flat)
 
 __all__ = ["FastOptics", "build_fast_optics", "fast_frame_irradiance"]
 
@@ -72,6 +66,7 @@ class FastOptics:
     rx_w: np.ndarray  # (Q,)
     n_gather: int
     layout: SensorLayout
+    bounce: bool = True
 
 
 def _body_frame(T: np.ndarray, p: np.ndarray) -> np.ndarray:
@@ -80,18 +75,22 @@ def _body_frame(T: np.ndarray, p: np.ndarray) -> np.ndarray:
 
 
 def build_fast_optics(layout: SensorLayout, rest_meshes: Sequence[ChamberMesh], rest_poses: Mapping[str, np.ndarray],
-                      *, n_patches: int = 128, element_angle: float = 0.35, max_level: int = 2) -> FastOptics:
+                      *, n_patches: int | None = None, element_angle: float = 0.35, max_level: int = 2,
+                      bounce: bool | None = None) -> FastOptics:
     """Precompute a robot's fast optics from its layout and one (rest) frame.
 
     rest_meshes : one ChamberMesh per chamber (topology is fixed from here on);
     rest_poses : the body poses of that frame (for the sample-point refinement);
-    n_patches : visibility/gather patches per chamber; element_angle (rad), max_level : LED-side
+    n_patches : visibility patches per chamber (None = the layout's [optics] n_patches); element_angle (rad), max_level : LED-side
     sample refinement (a face is split until each piece subtends <= element_angle from the
-    nearest LED or LDR it exchanges light with, at rest; the levels then stay fixed).
+    nearest LED or LDR it exchanges light with, at rest; the levels then stay fixed);
+    bounce : False = direct term only (None = the layout's [optics] bounce).
     """
     C = len(layout.chambers)
     if len(rest_meshes) != C:
         raise ConfigError(f"{len(rest_meshes)} meshes for {C} chambers")
+    if n_patches is None:
+        n_patches = int(layout.options["n_patches"])
     surf = surface_model(layout)
     lens_r = layout.p("led.lens_radius_mm").scalar() * 1e-3
     bodies = tuple(sorted(layout.bodies))
@@ -165,10 +164,14 @@ def build_fast_optics(layout: SensorLayout, rest_meshes: Sequence[ChamberMesh], 
         led_body[c, :nl], led_pos[c, :nl], led_dir[c, :nl], led_i0[c, :nl] = d["lb"], d["lp"], d["ld"], d["i0"]
         led_m[c, :nl, : d["lm"].shape[1]], led_w[c, :nl, : d["lw"].shape[1]] = d["lm"], d["lw"]
         rx_body[c, :nk], rx_pts[c, :nk], rx_nrm[c, :nk], rx_valid[c, :nk] = d["rb"], d["rp"], d["rn"], True
+    bounce = bool(layout.options["bounce"] if bounce is None else bounce)
+    if not bounce:  # direct term only: no gather samples at all
+        keep = np.zeros(len(s_face), dtype=bool)
+        s_face, s_bary, s_frac, s_cham, s_patch, s_part = (a[keep] for a in (s_face, s_bary, s_frac, s_cham, s_patch, s_part))
     return FastOptics(tuple(len(m.vertices) for m in rest_meshes), faces, s_face, s_bary, s_frac, s_cham, s_patch,
                       surf.albedo[s_part], surf.f0[s_part], surf.gloss[s_part], rep, p_cham, bodies, led_body,
                       led_pos, led_dir, led_i0, led_m, led_w, rx_body, rx_pts, rx_nrm, rx_valid, per[0]["w"],
-                      int(layout.options["gather_points"]), layout)
+                      int(layout.options["gather_points"]), layout, bounce)
 
 
 def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -216,14 +219,12 @@ def fast_frame_irradiance(fo: FastOptics, meshes: Sequence[ChamberMesh], body_po
     gn = np.repeat(rn, G, axis=1)
     g_ok = np.repeat(fo.rx_valid, G, axis=1)  # (C, KG)
     # ---- geometry of the samples (flat over chambers)
-    tri = V[fo.faces]  # (F, 3, 3)
-    avec = -0.5 * np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # inward area vectors
-    area = np.sqrt(_dot(avec, avec))
-    ts = tri[fo.s_face]  # (S, 3, 3)
+    ts = V[fo.faces[fo.s_face]]  # (S, 3, 3) (only the sampled faces' geometry is needed)
+    avec = -0.5 * np.cross(ts[:, 1] - ts[:, 0], ts[:, 2] - ts[:, 0])  # inward area vectors
+    a_s = np.sqrt(_dot(avec, avec))
     sp = np.einsum("sj,sjk->sk", fo.s_bary, ts)
-    a_s = area[fo.s_face]
     s_area = a_s * fo.s_frac
-    s_n = avec[fo.s_face] / np.maximum(a_s, 1e-300)[:, None]
+    s_n = avec / np.maximum(a_s, 1e-300)[:, None]
     sc = fo.s_cham
 
     def lobe(cos_t: np.ndarray, cham: np.ndarray | slice) -> np.ndarray:  # (N, L) cd
@@ -238,16 +239,15 @@ def fast_frame_irradiance(fo: FastOptics, meshes: Sequence[ChamberMesh], body_po
     r2 = _dot(d, d)
     r = np.sqrt(r2)
     e_ls = lobe(_dot(d, ld[sc]) / r, sc) * np.clip(-_dot(d, s_n[:, None, :]) / r, 0.0, None) / r2
-    dg = sp[:, None, :] - gp[sc]  # (S, KG, 3)
+    dg = sp[:, None, :] - gp[sc]  # (S, KG, 3) gather point -> sample
     rg2 = _dot(dg, dg)
-    rg = np.sqrt(rg2)
-    ug = dg / rg[..., None]
-    kern = (np.clip(_dot(ug, gn[sc]), 0, None) * np.clip(-_dot(ug, s_n[:, None, :]), 0, None)
-            * (s_area / 1.0)[:, None] / rg2) * g_ok[sc]
+    kern = (np.clip(_dot(dg, gn[sc]), 0, None) * np.clip(-_dot(dg, s_n[:, None, :]), 0, None)
+            * (s_area[:, None] / (rg2 * rg2))) * g_ok[sc]
     # only samples that both receive light and are seen
     act = (e_ls > 0).any(axis=1) & (kern > 0).any(axis=1)
     ia = np.flatnonzero(act)
     e_ls, kern, sca, spa = e_ls[ia], kern[ia], sc[ia], fo.s_patch[ia]
+    # (cosines above were left unnormalised: kern = cos cos A / r^2 = (d.n)(-d.m) A / r^4)
     # ---- direct (C, L, K*Q)
     qp = rp.reshape(C, K * Q, 3)
     qn = np.repeat(rn, Q, axis=1)
@@ -280,12 +280,15 @@ def fast_frame_irradiance(fo: FastOptics, meshes: Sequence[ChamberMesh], body_po
     tmax = sl * (1 - 1e-6) - 2 * _EPS
     tmax[:n1] = sl[:n1] - 2 * _EPS
     tmax = np.maximum(tmax, 0.0)
+    # ---- ray engine: build
     t1_ = time.perf_counter()
     eng = make_engine(engine)
     eng.build(V, fo.faces)
+    # ---- ray engine: occlusion query
     t2_ = time.perf_counter()
     occ = eng.occluded(org + u * _EPS, u, tmax) if len(org) else np.zeros(0, bool)
     t3_ = time.perf_counter()
+    # ---- combine
     vis = ~occ
     Vd = np.zeros(e_dir.shape)
     Vd[i_d] = vis[:n1]
@@ -301,6 +304,7 @@ def fast_frame_irradiance(fo: FastOptics, meshes: Sequence[ChamberMesh], body_po
     gidx = (sca[:, None] * KG + np.arange(KG)).ravel()
     diff_g = np.bincount(gidx, weights=(kv * (rho_a / np.pi * el.sum(axis=1))[:, None]).ravel(), minlength=C * KG)
     diffuse = (diff_g.reshape(C, K, G) * gw).sum(axis=2)
+    # ---- specular
     specular = np.zeros((C, K))
     f0_a = fo.s_f0[ia]
     if np.any(f0_a > 0):
@@ -308,11 +312,14 @@ def fast_frame_irradiance(fo: FastOptics, meshes: Sequence[ChamberMesh], body_po
         w_in = -d[ia] / r[ia][..., None]  # sample -> LED (A, L, 3)
         cos_i = np.clip(_dot(w_in, n_a[:, None, :]), 0, 1)
         refl = 2 * cos_i[..., None] * n_a[:, None, :] - w_in
-        cos_a = np.clip(np.matmul(refl, -ug[ia].transpose(0, 2, 1)), 0, 1)  # (A, L, KG)
+        wo = -dg[ia] / np.sqrt(rg2[ia])[..., None]  # sample -> gather point (A, KG, 3)
+        cos_a = np.clip(refl[:, :, None, 0] * wo[:, None, :, 0] + refl[:, :, None, 1] * wo[:, None, :, 1]
+                        + refl[:, :, None, 2] * wo[:, None, :, 2], 0, 1)  # (A, L, KG)
         g_a = fo.s_gloss[ia][:, None, None]
-        fres = f0_a[:, None] + (1 - f0_a[:, None]) * (1 - cos_i) ** 5
-        lob = (g_a + 2) / (2 * np.pi) * cos_a ** g_a
-        s_g = np.matmul((fres * el)[:, None, :], lob)[:, 0, :] * kv  # (A, KG)
+        ci5 = (1 - cos_i) ** 2
+        fres = f0_a[:, None] + (1 - f0_a[:, None]) * ci5 * ci5 * (1 - cos_i)
+        lob = cos_a ** g_a * ((g_a + 2) / (2 * np.pi))
+        s_g = (lob * (fres * el)[:, :, None]).sum(axis=1) * kv  # (A, KG)
         spec_g = np.bincount(gidx, weights=s_g.ravel(), minlength=C * KG)
         specular = (spec_g.reshape(C, K, G) * gw).sum(axis=2)
     m = fo.rx_valid

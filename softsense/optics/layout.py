@@ -336,7 +336,8 @@ def ldr_model_from_layout(layout: SensorLayout) -> LdrModel:
         rise_exponent=p("ldr.rise_exponent").scalar(), fall_exponent=p("ldr.fall_exponent").scalar(),
         memory_gain=p("ldr.memory_gain").scalar(), memory_tau_s=p("ldr.memory_tau_s").scalar(),
         vcc_v=p("electronics.vcc_v").scalar(), vref_v=p("electronics.vref_v").scalar(),
-        adc_bits=layout.options["adc_bits"], noise_lsb=p("electronics.noise_lsb").scalar())
+        adc_bits=layout.options["adc_bits"], noise_lsb=p("electronics.noise_lsb").scalar(),
+        led_drift_per_sqrt_s=p("electronics.led_drift_per_sqrt_s").scalar())
 
 
 def surface_model(layout: SensorLayout) -> SurfaceModel:

@@ -43,7 +43,8 @@ class LdrModel:
     tau_rise_10_s, tau_fall_10_s, rise_exponent, fall_exponent : float, the time-constant law;
     e_floor_lux : float, lower clamp of E in the tau law; memory_gain : float (0 = off);
     memory_tau_s : float; r_fixed_ohm : divider resistor (Ohm); vcc_v, vref_v : float volts;
-    adc_bits : int; noise_lsb : float (rms counts); gain : ADC gain; offset_lsb : counts.
+    adc_bits : int; noise_lsb : float (rms counts); gain : ADC gain; offset_lsb : counts;
+    led_drift_per_sqrt_s : float, relative LED brightness random walk per channel (0 = off).
     """
 
     r10_ohm: np.ndarray
@@ -64,6 +65,7 @@ class LdrModel:
     vref_v: float = 5.0
     adc_bits: int = 10
     noise_lsb: float = 0.7
+    led_drift_per_sqrt_s: float = 0.0
 
     @staticmethod
     def make(n_channels: int = 12, *, r10_ohm=15e3, gamma=0.65, r_dark_ohm=1e6, spectral_factor=1.0,
@@ -203,21 +205,23 @@ def interpolate_irradiance(lux: np.ndarray, src_rate: float, dst_rate: float) ->
 
 
 def simulate_sensors(model: LdrModel, irradiance: np.ndarray, mech_rate: float, adc_rate: float = 1000.0,
-                     seed: int | None = 0, *, state: LdrState | None = None, led_drift_per_sqrt_s: float = 0.0) -> SensorTrace:
+                     seed: int | None = 0, *, state: LdrState | None = None,
+                     led_drift_per_sqrt_s: float | None = None) -> SensorTrace:
     """Sensor stream from light-model illuminance.
 
     irradiance : (T_mech, C) float64 lux at the LDR faces, sampled at mech_rate Hz;
     adc_rate : Hz; seed : noise/drift seed (None = noiseless, no drift); state : initial
     LdrState (None = steady state at the first sample); led_drift_per_sqrt_s : relative LED
-    brightness random walk (per channel, 1/sqrt(s); 0 = off). Returns SensorTrace.
+    brightness random walk (per channel, 1/sqrt(s); None = the model's, 0 = off). Returns SensorTrace.
     """
     t, e = interpolate_irradiance(irradiance, mech_rate, adc_rate)
     if e.shape[1] != model.n_channels:
         raise ConfigError(f"irradiance has {e.shape[1]} channels, LDR model {model.n_channels}")
     rng = None if seed is None else np.random.default_rng(seed)
     dt = 1.0 / adc_rate
-    if led_drift_per_sqrt_s and rng is not None:
-        walk = np.cumsum(rng.normal(0.0, led_drift_per_sqrt_s * np.sqrt(dt), size=e.shape), axis=0)
+    drift = model.led_drift_per_sqrt_s if led_drift_per_sqrt_s is None else float(led_drift_per_sqrt_s)
+    if drift and rng is not None:
+        walk = np.cumsum(rng.normal(0.0, drift * np.sqrt(dt), size=e.shape), axis=0)
         e = e * np.exp(walk)
     st = ldr_init(model, e[0]) if state is None else state
     g = np.empty_like(e)

@@ -206,7 +206,7 @@ class JointScene(NamedTuple):
 
 
 def joint_scene(length: float = 0.05, bend: float = 0.0, bend_dir: float = 0.0, *, radius: float = 0.015,
-                centre_radius: float = 0.028, angles_deg=(90.0, 210.0, 330.0), **tube_kw) -> JointScene:
+                centre_radius: float = 0.025, angles_deg=(90.0, 210.0, 330.0), **tube_kw) -> JointScene:
     """Three constant-curvature bellows between a fixed bottom frame (z = 0) and a top frame.
 
     length m : arc length of the joint's central axis; bend rad, bend_dir rad : as ``tube``.
@@ -226,8 +226,8 @@ def joint_scene(length: float = 0.05, bend: float = 0.0, bend_dir: float = 0.0, 
     return JointScene(meshes, axis.top_pose)
 
 
-def membrane_scene(bulges=(0.0, 0.0, 0.0, 0.0), *, floor_depth: float = 0.015, width: float = 0.07,
-                   pitch: float = 0.075, n: int = 12, n_side: int = 3) -> list:
+def membrane_scene(bulges=(0.0, 0.0, 0.0, 0.0), *, floor_depth: float = 0.025, width: float = 0.07,
+                   pitch: float = 0.07, n: int = 12, n_side: int = 3) -> list:
     """Four module chambers (2 x 2, counter-clockwise from (-x, -y)): floors at z = -floor_depth,
     sheet at z = 0 on the rim, bulging up by ``bulges[k]`` m at module k's centre."""
     out = []

@@ -284,7 +284,7 @@ def face_geometry(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, 
 
 
 def group_faces(vertices: np.ndarray, faces: np.ndarray, part: np.ndarray | None = None,
-                n_patches: int = 192, *, seed: int = 0, normal_weight: float = 1.0) -> PatchGrouping:
+                n_patches: int = 192, *, seed: int = 0, normal_weight: float = 3.0) -> PatchGrouping:
     """Cluster faces into about ``n_patches`` patches (per part, by area) for visibility.
 
     Farthest-point seeds inside each part in the feature space (centroid, normal_weight *

@@ -8,6 +8,7 @@ and ``"live": ("softsense.runtime.commands:live", ...)``. Also runnable without 
 from __future__ import annotations
 
 import argparse
+import gc
 import logging
 import signal
 import sys
@@ -103,6 +104,8 @@ def configure_live(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1: lowest latency)")
     parser.add_argument("--radius", type=float, default=None, help="joint marker radius for the view, m")
+    parser.add_argument("--realtime", action="store_true",
+                        help="run the reader/predictor thread with SCHED_FIFO priority (Linux, root or CAP_SYS_NICE)")
 
 
 def _install_sigterm(stop: threading.Event) -> None:
@@ -175,7 +178,8 @@ def run_live(args: argparse.Namespace) -> int:
     publisher = PredictionPublisher(args.publish) if args.publish else None
     predictor = LivePredictor(model, rate=rate, publisher=publisher)
     reader = SerialReader(args.port, baudrate=args.baud, fmt=args.format,
-                          capacity=max(10_000, 4 * spec.window))
+                          capacity=max(10_000, 4 * spec.window), realtime=args.realtime)
+    gc.freeze()  # startup objects (torch, the model) out of the collector's way
     stop = threading.Event()
     _install_sigterm(stop)
     recorder = view = None

@@ -176,6 +176,7 @@ class VirtualDevice:
         self._seq = int(seq0)
         self._master: int | None = None
         self._slave: int | None = None
+        self._pending = b""
         self.port: str | None = None
         self._lock = threading.Lock()
         self._stop = threading.Event()
@@ -207,6 +208,7 @@ class VirtualDevice:
                 with contextlib.suppress(OSError):
                     os.close(fd)
         self._master = self._slave = None
+        self._pending = b""
         if self.link is not None:
             with contextlib.suppress(FileNotFoundError):
                 self.link.unlink()
@@ -232,17 +234,19 @@ class VirtualDevice:
 
     # -- streaming -------------------------------------------------------------------------
     def _write(self, data: bytes) -> bool:
+        """Non-blocking write; False (data dropped) if the pty is full or closed. The tail of a
+        partially written write is kept and sent first next time, so frames are never cut."""
         if self._master is None:
             return False
         try:
-            # a pty master accepts whole small writes or none (EAGAIN when full)
+            if self._pending:
+                n = os.write(self._master, self._pending)
+                self._pending = self._pending[n:]
+                if self._pending:
+                    return False
             n = os.write(self._master, data)
-            if n < len(data):  # partial write: finish blocking (rare)
-                os.set_blocking(self._master, True)
-                try:
-                    os.write(self._master, data[n:])
-                finally:
-                    os.set_blocking(self._master, False)
+            if n < len(data):
+                self._pending = data[n:]
             return True
         except BlockingIOError:
             return False

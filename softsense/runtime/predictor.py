@@ -146,11 +146,13 @@ class LivePredictor:
     sinks : callables ``(LiveResult) -> None`` (e.g. the live view), called for the newest
         result of each batch only
     max_batch : most windows per model call (older due samples beyond it are skipped)
+    resolution : surface grid (Ru, Rv) for "bezier" models
+    warmup : run :meth:`warmup` now
     """
 
     def __init__(self, model: LiveModel, *, rate: float | None = None, publisher: PredictionPublisher | None = None,
                  sinks: list[Callable[[LiveResult], None]] | None = None, max_batch: int = 256,
-                 resolution: tuple[int, int] = (30, 30)):
+                 resolution: tuple[int, int] = (30, 30), warmup: bool = True):
         self.model = model
         self.spec = model.spec
         if rate is not None and not 0 < rate <= self.spec.sensor_rate:
@@ -167,6 +169,20 @@ class LivePredictor:
         self._lat: deque[float] = deque(maxlen=2000)
         self._lock = threading.Lock()
         self.latest: LiveResult | None = None
+        if warmup:
+            self.warmup()
+
+    def warmup(self) -> None:
+        """Run the model and the shape evaluation on dummy windows (batch sizes 1..4, 3 times
+        each), so the first live predictions do not pay TorchScript's profiling/optimisation runs."""
+        x = np.full((4, self.spec.window, self.spec.n_channels), 512.0, np.float32)
+        for _ in range(3):
+            for b in (1, 2, 3, 4):
+                y = self.model.predict(x[:b])
+                if self.shape.target_type == "rigid":
+                    self.shape.pose(y)
+                else:
+                    self.shape.surface(y)
 
     @property
     def stats(self) -> PredictorStats:

@@ -115,11 +115,15 @@ class SerialReader:
     capacity : ring size in samples (default 10 s at 1 kHz)
     listeners : callables ``(ring, first, n, host_time_s, mono_s)`` called after ``n`` new samples
         (sample numbers ``first .. first+n-1``) were appended; exceptions are logged, not raised
+    realtime : run the reader thread (and so the predictor) under SCHED_FIFO priority 10
+        (Linux, needs root or CAP_SYS_NICE; otherwise a warning and normal scheduling). The
+        thread blocks in select() between frames, so it uses little CPU; Linux's RT throttling
+        bounds it anyway.
     """
 
     def __init__(self, port: str, *, baudrate: int = 2_000_000, fmt: str = "binary",
                  n_channels: int | None = None, capacity: int = 10_000, listeners: list[Listener] | None = None,
-                 backoff_min: float = 0.05, backoff_max: float = 1.0):
+                 backoff_min: float = 0.05, backoff_max: float = 1.0, realtime: bool = False):
         if fmt not in ("binary", "csv"):
             raise ValueError("fmt must be 'binary' or 'csv'")
         self.port = port
@@ -129,6 +133,8 @@ class SerialReader:
         self.capacity = capacity
         self.ring: RingBuffer | None = RingBuffer(capacity, n_channels) if n_channels else None
         self.listeners: list[Listener] = list(listeners or [])
+        self.realtime = realtime
+        self.realtime_active = False
         self.backoff_min = backoff_min
         self.backoff_max = backoff_max
         self.first_frame = threading.Event()
@@ -221,9 +227,20 @@ class SerialReader:
             if frames:
                 self._handle(frames, host_t, mono)
 
+    def _set_realtime(self) -> None:
+        import os
+
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))  # this thread only
+            self.realtime_active = True
+        except (AttributeError, PermissionError, OSError) as exc:
+            log.warning("cannot use real-time scheduling (%s); running with normal priority", exc)
+
     def _run(self) -> None:
         import serial
 
+        if self.realtime:
+            self._set_realtime()
         delay = self.backoff_min
         while not self._stop.is_set():
             try:

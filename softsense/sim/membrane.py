@@ -89,6 +89,9 @@ class ChamberMesh(NamedTuple):
     vertices : (V, 3) float64, metres, robot frame
     faces : (F, 3) int64, counter-clockwise seen from outside the cavity
     part : (F,) int64: 0 = deformable sheet (silicone), 1 = rigid floor and walls (PLA)
+
+    Where the sheet slides over a wall top, a horizontal strip of part-0 faces in z = 0 joins
+    the sheet to the wall; at rest (and on clamped edges) these faces have zero area.
     """
 
     vertices: np.ndarray
@@ -143,14 +146,14 @@ _SCHEMA: dict[str, dict[str, tuple]] = {
     "sheet": {"lid_thickness_mm": ("nonneg",), "cover_thickness_mm": ("nonneg",),
               "density_kg_m3": ("pos",), "bending_scale": ("nonneg",), "shore_a": ("nonneg",),
               "prestretch": ("pos",)},
-    "material": {"model": ("choice", ("yeoh", "neo-hookean")), "c10_kpa": ("pos",),
-                 "c20_kpa": ("nonneg",), "c30_kpa": ("nonneg",)},
+    "material": {"model": ("choice", ("yeoh", "neo-hookean")), "c10_kPa": ("pos",),
+                 "c20_kPa": ("nonneg",), "c30_kPa": ("nonneg",)},
     "environment": {"gravity_m_s2": ("nonneg",)},
     "mesh": {"cells_per_module": ("int", 2, 200)},
-    "limits": {"burst_pressure_kpa": ("pos",), "min_pressure_kpa": ("any",)},
-    "solver": {"rtol_force": ("pos",), "max_iter": ("int", 1, 10000), "max_substeps": ("int", 1, 1024)},
+    "limits": {"burst_pressure_kPa": ("pos",), "min_pressure_kPa": ("any",)},
+    "solver": {"rtol_force": ("pos",), "max_iter": ("int", 1, 10000), "max_substeps": ("int", 1, 1024),
+               "dt_s": ("nonneg",)},
 }
-_PASSTHROUGH = ("robot", "markers", "actuation", "mocap")  # read by softsense.sim.actuation / mocap
 
 
 def _merge(base: dict, over: dict, where: str = "") -> dict:
@@ -166,9 +169,8 @@ def _merge(base: dict, over: dict, where: str = "") -> dict:
 
 
 def _validate(cfg: dict) -> None:
-    for sec in cfg:
-        if sec not in _SCHEMA and sec not in _PASSTHROUGH:
-            raise ConfigError(f"membrane config: unknown section [{sec}] (known: {sorted(_SCHEMA) + list(_PASSTHROUGH)})")
+    """Check the mechanics sections (other top-level sections belong to other layers:
+    ``robot``, ``markers``, ``actuation``, ``mocap`` ...; they are left to their readers)."""
     for sec, keys in _SCHEMA.items():
         if sec not in cfg:
             raise ConfigError(f"membrane config: missing section [{sec}]")
@@ -197,10 +199,10 @@ def _validate(cfg: dict) -> None:
     sh = cfg["sheet"]
     if not sh["lid_thickness_mm"] + sh["cover_thickness_mm"] > 0:
         raise ConfigError("membrane config: the sheet needs a positive thickness (lid + cover)")
-    if cfg["limits"]["min_pressure_kpa"] >= cfg["limits"]["burst_pressure_kpa"]:
-        raise ConfigError("membrane config: min_pressure_kpa must be below burst_pressure_kpa")
-    if cfg["material"]["model"] == "neo-hookean" and (cfg["material"]["c20_kpa"] or cfg["material"]["c30_kpa"]):
-        raise ConfigError("membrane config: a neo-hookean material has c20_kpa = c30_kpa = 0")
+    if cfg["limits"]["min_pressure_kPa"] >= cfg["limits"]["burst_pressure_kPa"]:
+        raise ConfigError("membrane config: min_pressure_kPa must be below burst_pressure_kPa")
+    if cfg["material"]["model"] == "neo-hookean" and (cfg["material"]["c20_kPa"] or cfg["material"]["c30_kPa"]):
+        raise ConfigError("membrane config: a neo-hookean material has c20_kPa = c30_kPa = 0")
     half = cfg["markers"].get("surface_extent_mm", None)
     L = cfg["geometry"]["module_size_mm"]
     rows, cols = cfg["markers"]["grid"]
@@ -216,7 +218,8 @@ def load_membrane(robot: str | Path = "membrane", overrides: dict | None = None)
     """Build the membrane model from its TOML (name or path) with optional nested ``overrides``
     (e.g. ``{"sheet": {"lid_thickness_mm": 1.5}, "mesh": {"cells_per_module": 8}}``).
 
-    Raises :class:`ConfigError` on unknown sections/keys, missing keys, bad values.
+    Raises :class:`ConfigError` on unknown keys in the mechanics sections, override sections
+    absent from the file, missing keys and bad values.
     """
     spec = load_robot_toml(robot)
     if spec.get("robot", {}).get("kind") != "membrane":
@@ -232,7 +235,7 @@ def load_membrane(robot: str | Path = "membrane", overrides: dict | None = None)
     sh = cfg["sheet"]
     thick = (sh["lid_thickness_mm"] + sh["cover_thickness_mm"]) * mm
     mat = cfg["material"]
-    material = Yeoh(mat["c10_kpa"] * kpa, mat["c20_kpa"] * kpa, mat["c30_kpa"] * kpa)
+    material = Yeoh(mat["c10_kPa"] * kpa, mat["c20_kPa"] * kpa, mat["c30_kPa"] * kpa)
 
     grid = np.linspace(-L, L, 2 * n + 1)
     nx = len(grid)
@@ -254,9 +257,17 @@ def load_membrane(robot: str | Path = "membrane", overrides: dict | None = None)
     # module k: quadrant signs counter-clockwise from (-x, -y)
     signs = [(-1, -1), (1, -1), (1, 1), (-1, 1)]
     cen = sv[sf].mean(axis=1)
-    verts = [sv]
+    # fixed copies of the roller-supported wall-top nodes: the rigid walls end there, and a
+    # horizontal strip (z = 0) closes the gap to the sheet's sliding boundary, so the walls stay
+    # rigid and the pressure on them never loads the sheet (the strip has zero area at rest and
+    # lies in z = 0 where the rollers hold the sheet: it adds no volume and no in-plane force)
+    top_id = np.arange(n_sheet)
+    roller = np.nonzero(~np.all(fixed, axis=1) & (outer | wall))[0]
+    top_id[roller] = n_sheet + np.arange(len(roller))
+    verts = [sv, sv[roller]]
+    offset = n_sheet + len(roller)
     cav_faces, ch_nodes, ch_faces, ch_part, centers = [], [], [], [], []
-    offset = n_sheet
+    rad = np.linalg.norm(sv[:, :2], axis=1)
     for sx, sy in signs:
         in_q = (np.sign(cen[:, 0]) == sx) & (np.sign(cen[:, 1]) == sy)
         top = sf[in_q]
@@ -274,16 +285,25 @@ def load_membrane(robot: str | Path = "membrane", overrides: dict | None = None)
         rkey = he[:, 1] * n_sheet + he[:, 0]
         bnd = he[~np.isin(key, rkey)]
         i, j = bnd[:, 0], bnd[:, 1]
+        it, jt = top_id[i], top_id[j]
         ip, jp = floor_id[i], floor_id[j]
-        # split each wall quad (top i, j; floor i', j') along the diagonal from the top node
-        # nearer the sheet centre: a mirror-invariant choice, so mirrored modules get mirrored
-        # cavities (the quads are not planar once the roller-supported top nodes slide)
-        near_i = (np.linalg.norm(sv[i, :2], axis=1) < np.linalg.norm(sv[j, :2], axis=1))[:, None]
-        w1 = np.where(near_i, np.stack([j, i, jp], 1), np.stack([j, i, ip], 1))
-        w2 = np.where(near_i, np.stack([i, ip, jp], 1), np.stack([j, ip, jp], 1))
-        walls = np.concatenate([w1, w2])
-        faces = np.concatenate([top, walls, floor])
-        part = np.concatenate([np.zeros(len(top), np.int64), np.ones(len(walls) + len(floor), np.int64)])
+        strip = []
+        for a_, b_, at, bt in zip(i, j, it, jt):
+            if at == a_ and bt == b_:
+                continue  # clamped edge: the wall starts at the sheet
+            if at == a_:
+                strip.append((b_, a_, bt))
+            elif bt == b_:
+                strip.append((b_, a_, at))
+            elif rad[a_] < rad[b_]:  # mirror-invariant diagonal: from the node nearer the centre
+                strip += [(b_, a_, bt), (a_, at, bt)]
+            else:
+                strip += [(b_, a_, at), (b_, at, bt)]
+        strip = np.array(strip, np.int64).reshape(-1, 3)
+        # rigid vertical walls between the fixed wall-top nodes and the floor (planar quads)
+        walls = np.concatenate([np.stack([jt, it, ip], 1), np.stack([jt, ip, jp], 1)])
+        faces = np.concatenate([top, strip, walls, floor])
+        part = np.concatenate([np.zeros(len(top) + len(strip), np.int64), np.ones(len(walls) + len(floor), np.int64)])
         cav_faces.append(faces)
         used, local = np.unique(faces, return_inverse=True)
         ch_nodes.append(used)
@@ -304,10 +324,10 @@ def load_membrane(robot: str | Path = "membrane", overrides: dict | None = None)
     face, w = point_location(sv[:, :2], sf, grid_xy)
     sol = cfg["solver"]
     opts = SolverOptions(rtol_force=float(sol["rtol_force"]), max_iter=int(sol["max_iter"]),
-                         max_substeps=int(sol["max_substeps"]))
+                         max_substeps=int(sol["max_substeps"]), dt=float(sol["dt_s"]))
     lim = cfg["limits"]
-    return MembraneModel(cfg, layout, shell, n_sheet, grid, sf, L, depth, lim["burst_pressure_kpa"] * kpa,
-                         lim["min_pressure_kpa"] * kpa, rest_vol, np.array(centers), opts, sf[face], w,
+    return MembraneModel(cfg, layout, shell, n_sheet, grid, sf, L, depth, lim["burst_pressure_kPa"] * kpa,
+                         lim["min_pressure_kPa"] * kpa, rest_vol, np.array(centers), opts, sf[face], w,
                          tuple(ch_nodes), tuple(ch_faces), tuple(ch_part))
 
 
@@ -329,13 +349,14 @@ def _check(model: MembraneModel, inputs: MembraneInputs) -> ShellInputs:
         raise ConfigError("membrane pressures must be finite")
     if np.any(p[pc] > model.burst_pressure) or np.any(p[pc] < model.min_pressure):
         raise ConfigError(f"membrane pressure {p[pc] / 1e3} kPa outside [{model.min_pressure / 1e3}, "
-                          f"{model.burst_pressure / 1e3}] kPa (limits.burst_pressure_kpa / min_pressure_kpa)")
+                          f"{model.burst_pressure / 1e3}] kPa (limits.burst_pressure_kPa / min_pressure_kPa)")
     return ShellInputs(p, v)
 
 
 def step(model: MembraneModel, state: MembraneState, inputs: MembraneInputs,
          cache: SolverCache | None = None) -> StepResult:
-    """Quasi-static equilibrium under ``inputs``, warm-started from ``state``.
+    """Quasi-static equilibrium under ``inputs``, warm-started from ``state`` (or, when
+    ``solver.dt_s > 0`` in the config, one implicit-Euler step of that length).
 
     ``cache`` : optional :class:`~softsense.sim.shell.SolverCache`, one per simulated sequence:
     reuses the previous frame's factorisation (several times faster at a 100 Hz frame rate).

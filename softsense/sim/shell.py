@@ -49,7 +49,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from softsense.errors import ConfigError
-from softsense.sim.shell_mesh import interior_hinges, mesh_volume_hess_blocks, _skew
+from softsense.sim.shell_mesh import interior_hinges, mesh_volume_hess_blocks, skew
 
 __all__ = [
     "Yeoh",
@@ -222,6 +222,8 @@ class SolverOptions:
     dt : implicit-Euler time step, s (0 = quasi-static)
     bending_hessian : ``"exact"`` or ``"gauss_newton"`` (cheaper; Newton then converges
         slightly slower when hinges are far from their rest angles)
+    chord_contraction : a reused factorisation (chord step) is kept while each step reduces the
+        residual at least by this factor (0 < c < 1; 0.5 is a good trade at 100 Hz frame rates)
     """
 
     rtol_force: float = 1e-6
@@ -230,6 +232,7 @@ class SolverOptions:
     max_substeps: int = 16
     dt: float = 0.0
     bending_hessian: str = "exact"
+    chord_contraction: float = 0.5
 
     def __post_init__(self) -> None:
         if not (self.rtol_force > 0 and self.rtol_volume > 0):
@@ -238,6 +241,8 @@ class SolverOptions:
             raise ConfigError("max_iter and max_substeps must be >= 1")
         if self.dt < 0:
             raise ConfigError("dt must be >= 0")
+        if not 0 < self.chord_contraction < 1:
+            raise ConfigError("chord_contraction must be in (0, 1)")
         if self.bending_hessian not in ("exact", "gauss_newton"):
             raise ConfigError(f"bending_hessian must be 'exact' or 'gauss_newton', got {self.bending_hessian!r}")
 
@@ -546,7 +551,7 @@ def bending_energy(model: ShellModel, x: np.ndarray, order: int = 2, gauss_newto
         hess = (2 * k)[:, None, None] * (gf[:, :, None] * gf[:, None, :])
         return e_b, grad, hess.reshape(nh, 4, 3, 4, 3)
     Z = np.zeros((nh, 3, 3))
-    Sa, Se, Sb = _skew(a), _skew(e), _skew(b)
+    Sa, Se, Sb = skew(a), skew(e), skew(b)
     Dn1 = np.concatenate([Sa - Se, -Sa, Se, Z], 2)  # (H, 3, 12)
     Dn2 = np.concatenate([Se - Sb, Sb, Z, -Se], 2)
     eye = np.eye(3)
@@ -718,7 +723,7 @@ def _newton(model: ShellModel, x0: np.ndarray, p0: np.ndarray, vtarget: np.ndarr
     Pressure control minimises the total potential (Armijo backtracking on the energy);
     volume control solves the KKT system of ``Psi - sum p_k (V_k - V_k*)`` with a
     backtracking line search on the squared KKT residual. After a full Newton step the
-    factorisation is reused (chord step) while it keeps contracting the residual at least 3x per step.
+    factorisation is reused (chord step) while it keeps contracting the residual by ``opts.chord_contraction``.
     """
     pat = model._pattern
     free = model.free
@@ -769,7 +774,7 @@ def _newton(model: ShellModel, x0: np.ndarray, p0: np.ndarray, vtarget: np.ndarr
         if res <= tol_f and np.all(np.abs(verr) <= tol_v):
             return _Attempt(x, p, True, it - 1, res)
         log.debug("it %d res %.3e E %.6e lu %s shift %.1e", it, res, t.energy, lu is not None, shift)
-        if res > 0.3 * res_prev:
+        if res > opts.chord_contraction * res_prev:
             lu = None  # the old factorisation no longer contracts fast enough
         res_prev = res
         G = t.vol_grads[vc].reshape(nvc, -1)[:, free].T if nvc else None  # (n_free, nvc)

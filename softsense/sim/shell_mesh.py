@@ -34,6 +34,7 @@ __all__ = [
     "disk_mesh",
     "grid_mesh",
     "point_location",
+    "skew",
 ]
 
 
@@ -48,7 +49,7 @@ class TriMesh(NamedTuple):
     faces: np.ndarray
 
 
-def _skew(v: np.ndarray) -> np.ndarray:
+def skew(v: np.ndarray) -> np.ndarray:
     """(..., 3) -> (..., 3, 3) cross-product matrices: skew(a) @ b = a x b."""
     z = np.zeros(v.shape[:-1])
     return np.stack([
@@ -73,8 +74,9 @@ def mesh_volume_grad(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     f = np.asarray(faces)
     x = v[f]
     g = np.zeros_like(v)
-    # dV/dx0 = x1 x x2 / 6 etc. (cyclic); their sum over a face's vertices equals (2 A n) / 6 each
-    # up to a translation-invariant rearrangement; summed over a closed mesh both forms agree.
+    # exact derivative of sum_f x0 . (x1 x x2) / 6: dV/dx0 = x1 x x2 / 6 (cyclic). Per vertex of a
+    # closed mesh this equals the sum of its faces' area-weighted normals / 3 (the difference,
+    # x0 x (x1 - x2) / 6 per face, telescopes to zero around the vertex's closed one-ring).
     np.add.at(g, f[:, 0], np.cross(x[:, 1], x[:, 2]) / 6.0)
     np.add.at(g, f[:, 1], np.cross(x[:, 2], x[:, 0]) / 6.0)
     np.add.at(g, f[:, 2], np.cross(x[:, 0], x[:, 1]) / 6.0)
@@ -87,7 +89,7 @@ def mesh_volume_hess_blocks(x: np.ndarray) -> np.ndarray:
     x : (F, 3, 3) float64, metres, the three vertex positions of each face
     returns (F, 3, 3, 3, 3) float64, m: ``H[f, a, i, b, j] = d^2 V_f / dx_{a,i} dx_{b,j}``
     """
-    s = _skew(x) / 6.0  # (F, 3 vertices, 3, 3)
+    s = skew(x) / 6.0  # (F, 3 vertices, 3, 3)
     h = np.zeros((x.shape[0], 3, 3, 3, 3))
     # d/dx1 (x1 x x2) = -skew(x2); blocks (a, b) = -skew(x_c) for (a, b, c) cyclic, +skew(x_c) anticyclic
     for a, b, c in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):

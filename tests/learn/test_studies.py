@@ -115,3 +115,30 @@ def test_study_transfer_refuses_sklearn_and_mismatch(joint_ds, membrane_ds):
         study_transfer(joint_ds, joint_ds, model_type="mvlr")
     with pytest.raises(LayoutMismatchError):
         study_transfer(joint_ds, membrane_ds)
+
+
+def test_simulated_transfer_datasets_wiring(monkeypatch):
+    import types
+
+    import softsense.synth as synth
+    from softsense.learn.studies import REALITY_GAP, simulated_transfer_datasets
+
+    calls = []
+
+    def fake_sim(robot, *, duration_s, seed, episode=0, sequence="train", overrides=None, **kw):
+        calls.append((seed, episode, sequence, overrides))
+        shifted = overrides is not None
+        cap = fake_capture(robot, duration_s=duration_s, seed=seed + episode + (7 if sequence == "test" else 0),
+                           sequence=sequence, gain=GAIN if shifted else None, offset=OFFSET if shifted else None,
+                           source=f"{robot}_{seed}_{sequence}{episode}.c3d")
+        return types.SimpleNamespace(capture=cap)
+
+    monkeypatch.setattr(synth, "simulate_episode", fake_sim)
+    sim, real = simulated_transfer_datasets("joint", episodes=2, duration_s=0.5, seed=3)
+    assert [c[3] is None for c in calls] == [True] * 3 + [False] * 3
+    assert all(c[3] == REALITY_GAP["joint"] for c in calls[3:])
+    assert {c[0] for c in calls[:3]} != {c[0] for c in calls[3:]}  # other seeds for "reality"
+    for ds in (sim, real):
+        assert ds.split_sizes()["test"] > 0 and ds.split_sizes()["train"] > 0
+    # the shift is visible in the raw counts of the same motion
+    assert not np.allclose(sim.arrays("test").x.mean(), real.arrays("test").x.mean(), rtol=1e-3)

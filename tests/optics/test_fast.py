@@ -78,3 +78,14 @@ def test_joint_table_over_bend():
     test = np.stack([rng.uniform(0.0, 0.5, 6), rng.uniform(0, 2 * np.pi, 6)], axis=1)
     err = table.max_relative_error(sampler, test)
     assert err < 0.08, err
+
+
+def test_fast_direct_only_matches_reference_direct():
+    lay = load_layout("joint")
+    js = joint_scene(0.05, 0.4, 2.0, **TUBE)
+    fo = build_fast_optics(lay, js.meshes, {"top": js.top_pose}, bounce=False)
+    a = fast_frame_irradiance(fo, js.meshes, {"top": js.top_pose})
+    b = frame_irradiance(build_optics_model(lay, None, bounce=False), js.meshes, {"top": js.top_pose})
+    np.testing.assert_allclose(a.total, b.total, rtol=1e-9)
+    np.testing.assert_allclose(a.total, a.direct, rtol=0)
+    assert np.all(a.diffuse == 0) and np.all(a.specular == 0)

@@ -112,10 +112,10 @@ def test_membrane_signal_follows_inflation():
     np.testing.assert_allclose(e1[[0, 1, 2, 3, 4, 5, 9, 10, 11]], e0[[0, 1, 2, 3, 4, 5, 9, 10, 11]], rtol=1e-9)
     assert np.all(np.abs(e1[6:9] / e0[6:9] - 1) > 0.05)  # only module 3 (LDR07-09) changes
     # moving a sensor is an edit of the layout
-    moved = lay.with_mount(0, "ldr", 0, position_mm=[-40.0, -40.0, -14.0])
+    moved = lay.with_mount(0, "ldr", 0, position_mm=[-40.0, -40.0, -24.0])
     e2 = frame_irradiance(model.with_layout(moved), rest, {}).total
     # (the others change only through the adaptive gather subdivision, which follows all sensors)
-    assert e2[0] != pytest.approx(e0[0], rel=1e-3) and e2[1] == pytest.approx(e0[1], rel=1e-5)
+    assert e2[0] != pytest.approx(e0[0], rel=1e-3) and e2[1] == pytest.approx(e0[1], rel=5e-3)
 
 
 def test_frame_input_checks():

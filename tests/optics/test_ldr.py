@@ -127,3 +127,15 @@ def test_light_memory_optional():
     # after the bright phase, memory keeps the LDR more conductive than without it
     assert on.resistance_ohm[-1, 0] < off.resistance_ohm[-1, 0]
     assert off.resistance_ohm[-1, 0] == pytest.approx(1 / ldr_steady_conductance(m, np.array([5.0]))[0], rel=1e-6)
+
+
+def test_led_drift_optional_and_seeded():
+    m = LdrModel.make(2, r_fixed_ohm=5e3, noise_lsb=0.0)
+    E = np.full((201, 2), 50.0)
+    flat = simulate_sensors(m, E, 100.0, seed=1)
+    assert np.all(flat.lux == 50.0)
+    drifting = simulate_sensors(m.with_(led_drift_per_sqrt_s=0.05), E, 100.0, seed=1)
+    again = simulate_sensors(m, E, 100.0, seed=1, led_drift_per_sqrt_s=0.05)
+    np.testing.assert_array_equal(drifting.lux, again.lux)
+    rel = drifting.lux[-1] / 50.0 - 1
+    assert np.all(np.abs(rel) > 0) and np.all(np.abs(rel) < 0.05 * np.sqrt(2.0) * 5)

@@ -183,3 +183,17 @@ def test_bad_inputs_raise_config_error():
         SurfaceModel.make([1.5])
     with pytest.raises(ConfigError):
         LedArray.make([[0, 0, 0]], [[0, 0, 0]], 1.0, 0.2)
+
+
+def test_tube_top_pose_is_a_twist_free_bend():
+    for bend_dir in (0.0, 1.0, 2.5):
+        t = tube(0.015, 0.05, 0.6, bend_dir, n_around=16, n_along=8)
+        R = t.top_pose[:3, :3]
+        np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
+        assert np.linalg.det(R) == pytest.approx(1.0)
+        e_b = np.array([np.cos(bend_dir), np.sin(bend_dir), 0.0])
+        np.testing.assert_allclose(R[:, 2], np.cos(0.6) * np.array([0, 0, 1.0]) + np.sin(0.6) * e_b, atol=1e-12)
+        np.testing.assert_allclose(R @ np.cross([0, 0, 1.0], e_b), np.cross([0, 0, 1.0], e_b), atol=1e-12)
+        # the top cap's centre vertex is the pose's origin; the volume matches pi r^2 l
+        assert signed_volume(t.mesh) == pytest.approx(np.pi * 0.015 ** 2 * 0.05, rel=0.03)
+        np.testing.assert_allclose(t.mesh.vertices[-1], t.top_pose[:3, 3], atol=1e-15)

@@ -55,6 +55,12 @@ def test_rest_geometry(model):
 
 
 def test_chamber_meshes_closed_outward(model, single):
+    rest_meshes = membrane_chamber_meshes(model, membrane_rest_state(model))
+
+    def normals(cm):
+        x = cm.vertices[cm.faces]
+        return np.cross(x[:, 1] - x[:, 0], x[:, 2] - x[:, 0])
+
     for st in (membrane_rest_state(model), single[0]):
         meshes = membrane_chamber_meshes(model, st)
         assert len(meshes) == 4
@@ -67,13 +73,18 @@ def test_chamber_meshes_closed_outward(model, single):
             floor = cm.faces[cm.part == 1]
             zf = cm.vertices[floor].reshape(-1, 3)[:, 2]
             assert zf.min() == pytest.approx(-model.floor_depth)
-            # sheet faces point up (out of the cavity), floor faces down
+            n = normals(cm)
+            # the strip joining the sliding sheet to the wall tops: zero area at rest, in z = 0
+            strip = (cm.part == 0) & (np.linalg.norm(normals(rest_meshes[k]), axis=1) == 0)
+            assert np.all(cm.vertices[cm.faces[strip]][:, :, 2] == 0)
+            lid = (cm.part == 0) & ~strip
+            assert np.all(n[lid, 2] > 0)  # sheet faces point up, out of the cavity
             x = cm.vertices[cm.faces]
-            n = np.cross(x[:, 1] - x[:, 0], x[:, 2] - x[:, 0])
-            lid = cm.part == 0
-            assert np.all(n[lid, 2] > 0)
             bottom = np.all(np.isclose(x[:, :, 2], -model.floor_depth), axis=1)
             assert np.all(n[bottom, 2] < 0)
+            walls = (cm.part == 1) & ~bottom
+            assert np.all(np.abs(n[walls, 2]) < 1e-15)  # rigid vertical walls, never moved
+            np.testing.assert_array_equal(cm.vertices[cm.faces[cm.part == 1]], rest_meshes[k].vertices[rest_meshes[k].faces[cm.part == 1]])
             # the module's floor sits under its quadrant
             c = cm.vertices[np.unique(floor)][:, :2].mean(0)
             np.testing.assert_allclose(np.sign(c), np.sign(model.module_centers[k, :2]))
@@ -141,9 +152,9 @@ def test_config_validation():
     with pytest.raises(ConfigError, match="unknown config section"):
         load_membrane(overrides={"sheets": {"lid_thickness_mm": 1.0}})
     with pytest.raises(ConfigError):
-        load_membrane(overrides={"material": {"c10_kpa": -5.0}})
+        load_membrane(overrides={"material": {"c10_kPa": -5.0}})
     with pytest.raises(ConfigError):
-        load_membrane(overrides={"material": {"c20_kpa": -1.0}})
+        load_membrane(overrides={"material": {"c20_kPa": -1.0}})
     with pytest.raises(ConfigError):
         load_membrane(overrides={"geometry": {"module_size_mm": 50.0}})  # markers off the sheet
     with pytest.raises(ConfigError):
@@ -152,7 +163,7 @@ def test_config_validation():
         load_membrane(overrides={"mesh": {"cells_per_module": 7.5}})
     with pytest.raises(ConfigError):
         load_membrane("joint")
-    m = load_membrane(overrides={"mesh": {"cells_per_module": 4}, "limits": {"burst_pressure_kpa": 20.0}})
+    m = load_membrane(overrides={"mesh": {"cells_per_module": 4}, "limits": {"burst_pressure_kPa": 20.0}})
     st = membrane_rest_state(m)
     with pytest.raises(ConfigError, match="burst"):
         step(m, st, MembraneInputs(np.array([25 * KPA, 0, 0, 0])))

@@ -1,0 +1,211 @@
+"""Live-path latency: last byte of a frame written to the pty -> its prediction received over UDP.
+
+Runs, per model, the virtual device (this process, 12 channels at 1 kHz) and
+``softsense live --rate every --publish`` (a subprocess), and measures for every sample the
+time from the end of the ``os.write`` that carried its frame to the reception of its
+prediction datagram (``time.monotonic``, the same clock in both processes). Models are
+untrained stand-ins of the paper's sizes: LSTM 12 -> 50 hidden (joint, rigid pose) and FNN
+120 -> 50 sigmoid (membrane, 5 x 5 control points -> 30 x 30 surface).
+
+Also measured in-process: the 30 x 30 surface evaluation and pose projection per prediction,
+and the binary decoder's cost per frame.
+
+Usage::
+
+    .venv/bin/python bench/live_latency.py [--duration 60] [--models lstm,fnn] [--realtime]
+
+Prints one JSON object. Goals: p99 <= 2 ms and no dropped frames over 60 s; surface <= 0.1 ms.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import signal
+import socket
+import struct
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from softsense.runtime.device import SyntheticSource, VirtualDevice  # noqa: E402
+from softsense.runtime.model import write_standin_model  # noqa: E402
+from softsense.runtime.predictor import ShapeEvaluator  # noqa: E402
+from softsense.runtime.protocol import FrameDecoder, encode_frame  # noqa: E402
+
+MODELS = {"lstm": ("lstm", "rigid"), "fnn": ("fnn", "bezier")}
+_SEQ = struct.Struct("<q")
+
+
+def _percentiles(x_s: np.ndarray) -> dict:
+    if x_s.size == 0:
+        return {"n": 0}
+    ms = x_s * 1e3
+    return {"n": int(ms.size), "p50_ms": round(float(np.percentile(ms, 50)), 4),
+            "p90_ms": round(float(np.percentile(ms, 90)), 4), "p99_ms": round(float(np.percentile(ms, 99)), 4),
+            "p999_ms": round(float(np.percentile(ms, 99.9)), 4), "max_ms": round(float(ms.max()), 4)}
+
+
+def _set_realtime(prio: int) -> bool:
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+        return True
+    except (AttributeError, PermissionError, OSError):
+        return False
+
+
+def run_one(name: str, duration: float, tmp: Path, realtime: bool, warmup_s: float = 2.0) -> dict:
+    kind, target = MODELS[name]
+    model_dir = write_standin_model(tmp / name, kind=kind, target_type=target, seed=1)
+    n_max = int((duration + warmup_s + 30) * 1000)
+    write_t = np.full(n_max, np.nan)
+    recv_t = np.full(n_max, np.nan)
+
+    def on_write(seq0: int, n: int, t: float) -> None:
+        if seq0 + n <= n_max:
+            write_t[seq0:seq0 + n] = t
+
+    link = tmp / f"tty_{name}"
+    dev = VirtualDevice(SyntheticSource(12, seed=3), link=link, on_write=on_write)
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 8 << 20)
+    rx.bind(("127.0.0.1", 0))
+    rx.settimeout(0.2)
+    stop = threading.Event()
+
+    def receive() -> None:
+        if realtime:
+            _set_realtime(20)
+        while not stop.is_set():
+            try:
+                data = rx.recv(65536)
+            except socket.timeout:
+                continue
+            t = time.monotonic()
+            seq = _SEQ.unpack_from(data, 8)[0]
+            if 0 <= seq < n_max:
+                recv_t[seq] = t
+
+    def device() -> None:
+        if realtime:
+            _set_realtime(20)
+        dev.run()
+
+    dev.replug()
+    threads = [threading.Thread(target=receive, daemon=True), threading.Thread(target=device, daemon=True)]
+    for t in threads:
+        t.start()
+    cmd = [sys.executable, "-m", "softsense.runtime.commands", "live", "--port", str(link), "--model", str(model_dir),
+           "--rate", "every", "--publish", f"127.0.0.1:{rx.getsockname()[1]}"] + (["--realtime"] if realtime else [])
+    live = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    try:
+        for line in live.stdout:
+            if line.startswith("live: predicting"):
+                break
+        else:
+            raise RuntimeError(f"live did not start: {live.stderr.read()}")
+        time.sleep(warmup_s)
+        dropped0 = dev.stats.dropped
+        first = int(np.nanmax(np.where(np.isnan(write_t), -1, np.arange(n_max)))) + 1  # next frame to be written
+        time.sleep(duration)
+        last = int(np.nanmax(np.where(np.isnan(write_t), -1, np.arange(n_max))))  # last written
+        dropped1 = dev.stats.dropped
+        time.sleep(0.3)  # let the last predictions arrive
+    finally:
+        live.send_signal(signal.SIGINT)
+        out, err = live.communicate(timeout=30)
+        stop.set()
+        dev.stop()
+        dev.close()
+        for t in threads:
+            t.join(5)
+        rx.close()
+    sl = slice(first, last + 1)
+    w, r = write_t[sl], recv_t[sl]
+    sent = int(np.count_nonzero(~np.isnan(w)))
+    got = ~np.isnan(r) & ~np.isnan(w)
+    lat = r[got] - w[got]
+    summary = [ln for ln in out.splitlines() if ln.startswith("live: ") and "frames" in ln]
+    return {
+        "model": f"{kind} ({'12->50 LSTM, joint pose' if kind == 'lstm' else '120->50 sigmoid FNN, membrane 30x30'})",
+        "duration_s": duration,
+        "frames_sent": sent,
+        "device_dropped_frames": int(dropped1 - dropped0),  # pty full during the measured window
+        "predictions_received": int(got.sum()),
+        "missing_predictions": int(sent - got.sum()),
+        "latency": _percentiles(lat),
+        "live_summary": summary[-1] if summary else None,
+        "live_stderr_tail": err.strip().splitlines()[-3:] if err.strip() else [],
+    }
+
+
+def micro() -> dict:
+    rng = np.random.default_rng(0)
+    out = {}
+    ev = ShapeEvaluator("bezier", (5, 5), (30, 30))
+    y = rng.normal(size=(1, 75))
+    for _ in range(200):
+        ev.surface(y)
+    ts = []
+    for _ in range(5000):
+        t = time.perf_counter()
+        ev.surface(y)
+        ts.append(time.perf_counter() - t)
+    out["surface_30x30_eval"] = {"basis": ev.basis_source, **_percentiles(np.array(ts))}
+    evr = ShapeEvaluator("rigid")
+    yr = rng.normal(size=(1, 12))
+    ts = []
+    for _ in range(5000):
+        t = time.perf_counter()
+        evr.pose(yr)
+        ts.append(time.perf_counter() - t)
+    out["pose_so3_projection"] = _percentiles(np.array(ts))
+    vals = rng.integers(0, 1024, (10000, 12))
+    data = b"".join(encode_frame(i, i * 1000, v) for i, v in enumerate(vals))
+    dec = FrameDecoder(12)
+    t = time.perf_counter()
+    dec.feed(data)
+    bulk = time.perf_counter() - t
+    frames = [data[i * 36:(i + 1) * 36] for i in range(10000)]
+    dec = FrameDecoder(12)
+    t = time.perf_counter()
+    for f in frames:
+        dec.feed(f)
+    single = time.perf_counter() - t
+    out["decoder"] = {"bulk_us_per_frame": round(bulk / 10000 * 1e6, 3),
+                      "one_frame_per_feed_us": round(single / 10000 * 1e6, 3),
+                      "frames_per_s_bulk": int(10000 / bulk)}
+    return out
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--duration", type=float, default=60.0, help="measured seconds per model (default 60)")
+    ap.add_argument("--models", default="lstm,fnn", help="comma list of lstm, fnn")
+    ap.add_argument("--realtime", action="store_true", help="SCHED_FIFO for the live reader and this bench's threads")
+    args = ap.parse_args()
+    res = {"bench": "live_latency", "rate": "every", "channels": 12, "sensor_rate_hz": 1000,
+           "realtime": args.realtime, "host": {"cpus": os.cpu_count(), "python": platform.python_version(),
+                                               "loadavg_start": list(os.getloadavg())},
+           "micro": micro(), "runs": []}
+    with tempfile.TemporaryDirectory(prefix="ss_bench_") as tmp:
+        for name in [m.strip() for m in args.models.split(",") if m.strip()]:
+            res["runs"].append(run_one(name, args.duration, Path(tmp), args.realtime))
+    res["host"]["loadavg_end"] = list(os.getloadavg())
+    print(json.dumps(res, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
