@@ -150,6 +150,60 @@ def run_one(name: str, duration: float, tmp: Path, realtime: bool, warmup_s: flo
     }
 
 
+def pty_probe(duration: float, realtime: bool) -> dict:
+    """The transport alone: frame written to the pty -> read by a thread of this process (no
+    decoding, no model), to separate the kernel's pty path from the predictor."""
+    import select
+
+    dev = VirtualDevice(SyntheticSource(12, seed=3))
+    n_max = int((duration + 5) * 1000)
+    write_t = np.full(n_max, np.nan)
+    read_t = np.full(n_max, np.nan)
+
+    def on_write(seq0: int, n: int, t: float) -> None:
+        if seq0 + n <= n_max:
+            write_t[seq0:seq0 + n] = t
+
+    dev.on_write = on_write
+    dev.replug()
+    fd = os.open(dev.port, os.O_RDONLY | os.O_NOCTTY)
+    stop = threading.Event()
+
+    def reader() -> None:
+        if realtime:
+            _set_realtime(10)
+        count = 0
+        buf = b""
+        while not stop.is_set():
+            r, _, _ = select.select([fd], [], [], 0.1)
+            if not r:
+                continue
+            data = os.read(fd, 65536)
+            t = time.monotonic()
+            buf += data
+            k = len(buf) // 36
+            read_t[count:min(count + k, n_max)] = t
+            count += k
+            buf = buf[k * 36:]
+
+    def device() -> None:
+        if realtime:
+            _set_realtime(20)
+        dev.run(duration)
+
+    th = [threading.Thread(target=reader, daemon=True), threading.Thread(target=device, daemon=True)]
+    for t in th:
+        t.start()
+    th[1].join()
+    time.sleep(0.2)
+    stop.set()
+    th[0].join(5)
+    dev.close()
+    os.close(fd)
+    ok = ~np.isnan(write_t) & ~np.isnan(read_t)
+    return {"duration_s": duration, **_percentiles(read_t[ok] - write_t[ok])}
+
+
 def micro() -> dict:
     rng = np.random.default_rng(0)
     out = {}
@@ -198,7 +252,7 @@ def main() -> int:
     res = {"bench": "live_latency", "rate": "every", "channels": 12, "sensor_rate_hz": 1000,
            "realtime": args.realtime, "host": {"cpus": os.cpu_count(), "python": platform.python_version(),
                                                "loadavg_start": list(os.getloadavg())},
-           "micro": micro(), "runs": []}
+           "micro": micro(), "pty_transport": pty_probe(min(10.0, args.duration), args.realtime), "runs": []}
     with tempfile.TemporaryDirectory(prefix="ss_bench_") as tmp:
         for name in [m.strip() for m in args.models.split(",") if m.strip()]:
             res["runs"].append(run_one(name, args.duration, Path(tmp), args.realtime))

@@ -317,8 +317,10 @@ def evaluate_model(model: Any, dataset: Any, split: str = "test", *, channels: S
         against the dataset first (:class:`LayoutMismatchError` when they differ)
     dataset : an HDF5 dataset path or a ``Dataset`` (:func:`softsense.capture.dataset.read_dataset`)
     split : ``"test"`` (default), ``"val"`` or ``"train"``
-    channels : use these dataset channels as the model's inputs (a channel-subset model); by
-        default the model's own channel list selects the dataset's columns
+    channels : use these dataset channels as the model's inputs (a channel-subset model). By
+        default all dataset channels in their stored order, which must equal the model's
+        list; a model trained on a proper subset of the dataset's channels gets its columns
+        by name. The same channels in another order are refused (another wiring or layout).
     max_frames : evaluate at most this many frames (evenly spaced), for quick studies
 
     Returns
@@ -333,8 +335,14 @@ def evaluate_model(model: Any, dataset: Any, split: str = "test", *, channels: S
     if arr.x.shape[0] == 0:
         raise ConfigError(f"the dataset has no frames in split {split!r}")
     mchan = tuple(minfo.get("channels") or ())
-    use = tuple(channels) if channels is not None else (mchan or tuple(ds.info.channels))
-    x = _data.select_channels(arr.x, tuple(ds.info.channels), use)
+    dchan = tuple(ds.info.channels)
+    if channels is not None:
+        use = tuple(channels)
+    elif mchan and set(mchan) < set(dchan):
+        use = mchan  # a channel-subset model (sensor studies): its columns, by name
+    else:
+        use = dchan  # all channels as stored: the model must have exactly this list, same order
+    x = _data.select_channels(arr.x, dchan, use)
     _data.check_model_dataset(est, minfo, ds.info, use)
     idx = np.arange(x.shape[0])
     if max_frames is not None and x.shape[0] > max_frames:

@@ -195,8 +195,10 @@ def run_live(args: argparse.Namespace) -> int:
                     f"(expected {args.format} frames of {spec.n_channels} channels)")
         if args.format == "csv":  # the board announces its channel names about once a second
             t1 = time.monotonic()
-            while reader.channels is None and time.monotonic() - t1 < 2.5 and not stop.is_set():
+            while reader.channels is None and time.monotonic() - t1 < 5.0 and not stop.is_set():
                 time.sleep(0.05)
+            if reader.channels is None:
+                log.warning("the CSV stream did not announce its channel names; checking the count only")
         check_layout(spec, reader.n_channels, reader.channels)
         if args.record:
             recorder = _Recorder(args.record, spec.channels, spec.sensor_rate,
@@ -214,11 +216,10 @@ def run_live(args: argparse.Namespace) -> int:
         _say(f"live: predicting {'every sample' if rate is None else f'at {rate:g} Hz'}"
              + (f", publishing to {args.publish}" if args.publish else "")
              + (f", recording to {args.record}" if args.record else ""))
-        t0 = time.monotonic()
         try:
-            while not stop.wait(0.2):
-                if args.duration is not None and time.monotonic() - t0 >= args.duration:
-                    break
+            # one long wait (no periodic wake-ups: the main thread never competes with the
+            # reader thread for the GIL); SIGINT interrupts it, SIGTERM sets ``stop``
+            stop.wait(args.duration)
         except KeyboardInterrupt:
             _say("live: interrupted, shutting down")
     finally:

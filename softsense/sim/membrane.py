@@ -9,7 +9,8 @@ modules (the lines x = 0 and y = 0) support the sheet as rollers (z fixed, in-pl
 over it and pulls material across the walls from its neighbours, which flatten slightly and
 move in-plane: the coupling the paper describes. Each module's cavity is closed by its rigid
 walls and its rigid floor at ``z = -floor_depth`` (where the LEDs and LDRs sit), so its
-volume, and the pressure-volume work, are exact on the mesh.
+volume, and the pressure-volume work, are exact on the mesh. Under vacuum the sheet lands on
+the floor (penalty contact, ``floor_contact_stiffness_kPa_per_mm``).
 
 Robot frame: origin at the frame markers' centroid, z up, the sheet's rest plane at z = 0
 (``frame_z_mm`` of the marker layout is the frame markers' height). Modules are numbered
@@ -142,7 +143,8 @@ class MembraneModel:
 # section -> key -> (kind, lower bound (exclusive unless noted) or allowed values)
 _SCHEMA: dict[str, dict[str, tuple]] = {
     "geometry": {"module_size_mm": ("pos",), "floor_depth_mm": ("pos",),
-                 "wall_support": ("choice", ("roller", "clamped"))},
+                 "wall_support": ("choice", ("roller", "clamped")),
+                 "floor_contact_stiffness_kPa_per_mm": ("nonneg",)},
     "sheet": {"lid_thickness_mm": ("nonneg",), "cover_thickness_mm": ("nonneg",),
               "density_kg_m3": ("pos",), "bending_scale": ("nonneg",), "shore_a": ("nonneg",),
               "prestretch": ("pos",)},
@@ -188,7 +190,8 @@ def _validate(cfg: dict) -> None:
                 continue
             if kind == "int":
                 if not isinstance(v, int) or isinstance(v, bool) or not (rule[1] <= v <= rule[2]):
-                    raise ConfigError(f"membrane config: {sec}.{k} = {v!r}, expected an integer in [{rule[1]}, {rule[2]}]")
+                    raise ConfigError(f"membrane config: {sec}.{k} = {v!r}, expected an integer "
+                                      f"in [{rule[1]}, {rule[2]}]")
                 continue
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
                 raise ConfigError(f"membrane config: {sec}.{k} = {v!r} is not a finite number")
@@ -314,9 +317,12 @@ def load_membrane(robot: str | Path = "membrane", overrides: dict | None = None)
     fx = np.ones((len(rest), 3), bool)
     fx[:n_sheet] = fixed
     gmag = cfg["environment"]["gravity_m_s2"]
+    kc = g["floor_contact_stiffness_kPa_per_mm"] * kpa / mm  # Pa per m of penetration
+    planes = [((0.0, 0.0, -depth), (0.0, 0.0, 1.0))] if kc > 0 else []
     shell = make_shell_model(rest, sf, thickness=thick, material=material, density=sh["density_kg_m3"],
                              bending_scale=sh["bending_scale"], fixed=fx, cavities=cav_faces,
-                             gravity=(0.0, 0.0, -gmag), prestretch=float(sh["prestretch"]))
+                             gravity=(0.0, 0.0, -gmag), prestretch=float(sh["prestretch"]),
+                             contact_planes=planes, contact_stiffness=kc)
     rest_vol = cavity_volumes(shell, rest)
     if np.any(rest_vol <= 0):
         raise ConfigError("internal: module cavity not outward oriented")

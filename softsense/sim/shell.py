@@ -129,6 +129,9 @@ class ShellModel:
     fixed : (N, 3) bool, True where a DOF is prescribed (pinned / attached)
     cavities : K face arrays ``(F_k, 3) int64``, each a closed, outward-oriented surface
     gravity : (3,) float64, m/s^2
+    contact_points, contact_normals : (P, 3) float64: rigid half-spaces ``(x - q) . n >= 0``
+        that the elastic nodes may not penetrate (penalty ``kappa a_i d_i^2 / 2``, ``d_i`` the
+        penetration, ``a_i`` the node's rest area); contact_stiffness ``kappa``, Pa/m
     Derived (precomputed): ``dm_inv (T, 2, 2)``, ``area0 (T,)`` m^2, ``hinges (H, 4)``,
     ``hinge_k (H,)`` N m (``k_b w_e``), ``theta0 (H,)`` rad, ``mass (N,)`` kg, ``free (3N,)``
     bool, the Hessian pattern, ``h_char`` (m, mean edge length), ``force_scale`` (N).
@@ -152,6 +155,10 @@ class ShellModel:
     free: np.ndarray = field(repr=False)
     h_char: float = 0.0
     force_scale: float = 0.0
+    contact_points: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)), repr=False)
+    contact_normals: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)), repr=False)
+    contact_stiffness: float = 0.0
+    node_area: np.ndarray = field(default_factory=lambda: np.zeros(0), repr=False)
     _pattern: "_Pattern | None" = field(default=None, repr=False)
 
     @property
@@ -307,6 +314,8 @@ def make_shell_model(
     cavities: tuple[np.ndarray, ...] | list[np.ndarray] = (),
     gravity: tuple[float, float, float] | np.ndarray = (0.0, 0.0, 0.0),
     prestretch: float = 1.0,
+    contact_planes: tuple | list = (),
+    contact_stiffness: float = 0.0,
 ) -> ShellModel:
     """Validate the inputs and precompute everything the solver needs.
 
@@ -314,7 +323,10 @@ def make_shell_model(
     fixed : (N, 3) bool (None = nothing fixed); cavities : closed outward face sets (F_k, 3) int;
     gravity : (3,) m/s^2; prestretch : isotropic in-plane stretch of ``rest`` relative to the
     stress-free reference (1 = ``rest`` is stress free; 1.02 = the sheet was stretched 2 % when
-    mounted, which removes slack and wrinkling mechanisms). Raises :class:`ConfigError` on bad values.
+    mounted, which removes slack and wrinkling mechanisms); contact_planes : ``[(point (3,) m,
+    normal (3,)), ...]`` rigid half-spaces (the normal points to the allowed side), enforced by a
+    penalty of stiffness ``contact_stiffness`` (Pa per metre of penetration; e.g. 2e8 lets a
+    20 kPa pressure push 0.1 mm in). Raises :class:`ConfigError` on bad values.
     """
     rest = np.array(rest, dtype=np.float64)
     tris = np.array(triangles, dtype=np.int64)
@@ -361,9 +373,20 @@ def make_shell_model(
     edges = np.concatenate([rest[tris[:, 1]] - rest[tris[:, 0]], rest[tris[:, 2]] - rest[tris[:, 1]]])
     h_char = float(np.mean(np.linalg.norm(edges, axis=1)))
     force_scale = float(material.c10 * np.mean(t) * h_char)
+    cq = np.array([np.asarray(q, float).reshape(3) for q, _ in contact_planes]).reshape(-1, 3)
+    cn = np.array([np.asarray(nv, float).reshape(3) for _, nv in contact_planes]).reshape(-1, 3)
+    if len(cn) and (np.any(np.linalg.norm(cn, axis=1) == 0) or not np.isfinite(cn).all()):
+        raise ConfigError("contact plane normals must be finite and non-zero")
+    cn = cn / np.maximum(np.linalg.norm(cn, axis=1, keepdims=True), 1e-300)
+    if not (np.isfinite(contact_stiffness) and contact_stiffness >= 0):
+        raise ConfigError("contact_stiffness must be >= 0")
+    if len(cn) and contact_stiffness == 0:
+        raise ConfigError("contact planes need a positive contact_stiffness")
+    node_area = np.zeros(n)
+    np.add.at(node_area, tris.ravel(), np.repeat(area0 / 3.0, 3))
     model = ShellModel(rest, tris, t, material, float(density), float(bending_scale), fx, cav,
                        np.asarray(gravity, dtype=np.float64).reshape(3), dm_inv, area0, h, hinge_k,
-                       theta0, mass, free, h_char, force_scale)
+                       theta0, mass, free, h_char, force_scale, cq, cn, float(contact_stiffness), node_area)
     object.__setattr__(model, "_pattern", _build_pattern(model))
     return model
 
@@ -398,6 +421,8 @@ def _build_pattern(model: ShellModel) -> _Pattern:
     free_node = (~model.fixed).any(axis=1)
     cav_active = tuple(np.nonzero(free_node[c].any(axis=1))[0] for c in model.cavities)
     blocks += [c[a] for c, a in zip(model.cavities, cav_active)]
+    if len(model.contact_normals):
+        blocks.append(np.arange(model.n_nodes)[:, None])  # 3x3 node blocks
     for b in blocks:
         r, c = _pairs(_elem_dofs(b))
         rows.append(r)
@@ -612,7 +637,7 @@ def shell_energy(
     order: int = 2,
     bending_gauss_newton: bool = False,
 ) -> EnergyTerms:
-    """Total potential ``Psi(x) = E_mem + E_bend - sum_k p_k V_k - f . x - m g . x (+ inertia)``.
+    """Total potential ``Psi(x) = E_mem + E_bend - sum_k p_k V_k - f . x - m g . x (+ contact, inertia)``.
 
     x : (N, 3) float64, metres; pressures : (K,) Pa; forces : (N, 3) N or None;
     inertia : (x_pred (N, 3) m, h s) for implicit Euler, or None.
@@ -637,6 +662,14 @@ def shell_energy(
         xp, hstep = inertia
         dx = x - xp
         energy += float(0.5 / hstep**2 * np.einsum("n,ni,ni->", model.mass, dx, dx))
+    use_c = len(model.contact_normals) > 0
+    if use_c:
+        # penetration d[p, i] = max(0, -(x_i - q_p) . n_p), weighted by the node's rest area
+        offs = np.einsum("pi,pi->p", model.contact_points, model.contact_normals)
+        gap = np.einsum("ni,pi->pn", x, model.contact_normals) - offs[:, None]
+        pen = np.maximum(-gap, 0.0)
+        ka = model.contact_stiffness * model.node_area
+        energy += float(0.5 * np.einsum("n,pn->", ka, pen**2))
     if order == 0:
         return EnergyTerms(energy, np.zeros_like(x), None, vols, np.zeros((model.n_cavities,) + x.shape))
     pat = model._pattern
@@ -649,6 +682,8 @@ def shell_energy(
     grad -= fg
     if inertia is not None:
         grad += model.mass[:, None] * (x - xp) / hstep**2
+    if use_c:
+        grad -= np.einsum("n,pn,pi->ni", ka, pen, model.contact_normals)
     hess = None
     if order >= 2:
         vals = [hm.reshape(-1)]
@@ -656,6 +691,10 @@ def shell_energy(
             vals.append(hb.reshape(-1))
         for k, f in enumerate(model.cavities):
             vals.append((-p[k] * mesh_volume_hess_blocks(x[f[model._pattern.cav_active[k]]])).reshape(-1))
+        if use_c:
+            act = (pen > 0).astype(float)
+            nn = np.einsum("pi,pj->pij", model.contact_normals, model.contact_normals)
+            vals.append(np.einsum("n,pn,pij->nij", ka, act, nn).reshape(-1))
         dg = np.zeros(3 * n)
         if inertia is not None:
             dg += np.repeat(model.mass, 3) / hstep**2

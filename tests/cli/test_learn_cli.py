@@ -63,6 +63,13 @@ def test_dataset_train_evaluate_report(files, tmp_path, capsys):
     rep = tmp_path / "rep"
     assert cli.main(["report", str(res), "--out", str(rep)]) == 0
     assert (rep / "report.md").is_file() and (rep / "comparison.png").is_file()
+    # a dataset whose channels are in another order is refused, nothing written
+    swapped = tmp_path / "s.h5"
+    assert cli.main(["dataset", files["swapped"], "--robot", "joint", "--val-fraction", "0",
+                     "--out", str(swapped)]) == 0
+    capsys.readouterr()
+    assert cli.main(["evaluate", str(model), str(swapped), "--split", "train", "--out", str(tmp_path / "x.json")]) == 2
+    assert "channels" in capsys.readouterr().err and not (tmp_path / "x.json").exists()
 
 
 def test_finetune_and_mismatch(files, tmp_path, capsys):

@@ -79,7 +79,7 @@ def test_rate_limited_in_process(tmp_path, model_dirs):
     seqs = np.array([r.seq for r in results])
     assert np.all(np.diff(seqs) >= 20)  # never faster than 50 Hz
     np.testing.assert_allclose(np.stack([r.raw for r in results]), _offline(model, seqs), rtol=1e-10)
-    assert pred.stats.predictions == len(results) or pred.stats.predictions >= len(results)
+    assert pred.stats.predictions >= len(results) and pred.stats.batches == pred.stats.predictions
 
 
 def test_channel_count_mismatch_exits_2(tmp_path, model_dirs, live_procs):

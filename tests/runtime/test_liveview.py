@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import shutil
-import time
 import urllib.request
 
 import numpy as np
@@ -97,4 +96,3 @@ def test_page_renders_live_mesh(tmp_path, model_dirs, live_procs, browser, name)
     assert drawn > 1000
     assert "ms" in lat
     assert all(u.startswith(url) for u in requests), requests  # everything served by our server
-    time.sleep(0)

@@ -106,7 +106,7 @@ def test_runtime_import_does_not_import_training():
 
     code = ("import sys, softsense.runtime, softsense.runtime.commands, softsense.runtime.liveview;"
             "from softsense.runtime.model import load_model;"
-            "bad=[m for m in sys.modules if m.startswith('softsense.learn')];"
+            "bad=[m for m in sys.modules if m.startswith(('softsense.learn', 'torch', 'serial'))];"
             "print(bad); sys.exit(1 if bad else 0)")
     assert subprocess.run([sys.executable, "-c", code]).returncode == 0
 

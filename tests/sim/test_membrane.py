@@ -136,6 +136,18 @@ def test_monotone_in_pressure_and_warm_start(model):
     assert again.converged and again.iterations == 0
 
 
+def test_vacuum_lands_on_floor(model):
+    r = step(model, membrane_rest_state(model), MembraneInputs(np.array([-20 * KPA, 0, 0, 0])))
+    assert r.converged
+    z = r.state.x[: model.n_sheet, 2]
+    kappa = model.config["geometry"]["floor_contact_stiffness_kPa_per_mm"] * 1e6  # Pa/m
+    # the sheet lies on the floor, pressed in by at most p / kappa (contact pressure <= vacuum)
+    pen = -(z.min() + model.floor_depth)
+    assert 0.2 * 20 * KPA / kappa < pen <= 1.05 * 20 * KPA / kappa
+    assert (z < -model.floor_depth + 1e-3).sum() >= 5  # a patch of the sheet is on the floor
+    assert membrane_volumes(model, r.state)[0] < 0.6 * model.rest_volumes[0]
+
+
 def test_volume_control_consistent(model, single):
     st0 = single[0]
     vols = membrane_volumes(model, st0)

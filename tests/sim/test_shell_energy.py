@@ -176,3 +176,23 @@ def test_model_validation():
         make_shell_model(v, f[:, [0, 0, 1]], thickness=1e-3, material=Yeoh(1e5))  # degenerate
     with pytest.raises(ConfigError):
         make_shell_model(np.vstack([v, [[5, 5, 5]]]), f, thickness=1e-3, material=Yeoh(1e5))  # free orphan node
+
+
+def test_contact_penalty_gradient_hessian_fd():
+    v, f = icosphere_mesh(0.03, 1)
+    m = make_shell_model(v, f, thickness=1e-3, material=Yeoh(1e5), cavities=[f],
+                         contact_planes=[((0.0, 0.0, -0.02), (0.1, 0.0, 1.0))], contact_stiffness=2e8)
+    x = _state(m, 7)
+    gap = (x - [0, 0, -0.02]) @ (np.array([0.1, 0, 1.0]) / np.linalg.norm([0.1, 0, 1.0]))
+    assert (gap < -1e-4).sum() >= 3 and (gap > 1e-4).sum() >= 3  # some nodes in contact, some free
+    assert np.abs(gap).min() > 1e-6  # no node at the kink (finite differences are smooth there)
+    p = np.array([1000.0])
+
+    def fun(xx):
+        t = shell_energy(m, xx, p)
+        return t.energy, t.grad.ravel(), t.hess.toarray()
+
+    _fd_check(fun, x, n_dirs=20, seed=7, eps=1e-8)
+    with pytest.raises(ConfigError):
+        make_shell_model(v, f, thickness=1e-3, material=Yeoh(1e5), contact_planes=[((0, 0, 0), (0, 0, 0))],
+                         contact_stiffness=1.0)
