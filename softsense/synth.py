@@ -59,6 +59,13 @@ SEQUENCES = ("train", "test")
 EPISODE_DEFAULTS: dict[str, Any] = {
     "marker_rate_hz": 100.0,
     "sensor_rate_hz": 1000.0,
+    # lowest rate of the mechanics and optics solves; between solves, marker positions are
+    # monotone cubic (PCHIP) interpolants in time and illuminance is linear (0 = the robot's default: joint 100 Hz,
+    # membrane 20 Hz, where the shell solve dominates; the error against solving every frame
+    # is measured by tests/test_synth.py)
+    "mechanics_rate_hz": 0.0,
+    # ... and a solve wherever a chamber pressure moved by more than this since the last one
+    "mechanics_max_change_kPa": 0.5,
     # the light model; false writes pressures only (no LDR channels)
     "optics": True,
     # draw the sensor build (per-unit LED/LDR spread, placement jitter) from the layout ranges
@@ -224,6 +231,68 @@ def _optics_fn(layout: Any, sim: Any) -> Callable[[list, dict], np.ndarray]:
     return lambda meshes, poses: fast_frame_irradiance(fo, meshes, poses).total
 
 
+def _mechanics_rate(kind: str, ep: Mapping[str, Any]) -> float:
+    rate = float(ep["mechanics_rate_hz"])
+    if rate <= 0:
+        rate = 100.0 if kind == "joint" else 20.0
+    return min(rate, float(ep["marker_rate_hz"]))
+
+
+def _solve_frames(inputs: np.ndarray, marker_rate: float, mech_rate: float, max_change: float) -> np.ndarray:
+    """Marker frames at which the mechanics is solved.
+
+    inputs : (T, n) float64, the frames' actuation inputs (pressures Pa, payload ...)
+    At least every ``marker_rate / mech_rate``-th frame, and earlier wherever an input moved by
+    more than ``max_change`` since the last solve (steps, fast ramps; then the frame before it is
+    solved too, so that no interpolated interval spans the turn), and always the first and last
+    frame. Returns (K,) int64, increasing.
+    """
+    step = int(round(marker_rate / mech_rate))
+    if step < 1 or abs(marker_rate / step - mech_rate) > 1e-9:
+        raise ConfigError(f"episode.mechanics_rate_hz {mech_rate} must divide the marker rate {marker_rate}")
+    T = len(inputs)
+    if step == 1:
+        return np.arange(T)
+    idx = [0]
+    for i in range(1, T):
+        if i - idx[-1] >= step:
+            idx.append(i)
+        elif np.max(np.abs(inputs[i] - inputs[idx[-1]])) > max_change:
+            if idx[-1] != i - 1:
+                idx.append(i - 1)  # the input may have turned between i - 1 and i: pin both sides
+            idx.append(i)
+    if idx[-1] != T - 1:
+        idx.append(T - 1)
+    return np.asarray(idx, dtype=np.int64)
+
+
+def _to_frames(idx: np.ndarray, T: int, truth_s: np.ndarray, irr_s: np.ndarray,
+               conv_s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Solved samples at frames ``idx`` -> every marker frame 0..T-1.
+
+    Markers (K, M, 3) -> (T, M, 3) by monotone cubic (PCHIP) interpolation in time, which does
+    not overshoot at pressure steps (linear for fewer than 4 solves);
+    illuminance (K, C) -> (T, C) linearly (it is positive and feeds the LDR's own dynamics);
+    a frame is converged only if the solves on both sides of it converged.
+    """
+    if len(idx) == T:
+        return truth_s, irr_s, conv_s
+    t = np.arange(T, dtype=np.float64)
+    if len(idx) >= 4:
+        from scipy.interpolate import PchipInterpolator
+
+        truth = PchipInterpolator(idx.astype(np.float64), truth_s, axis=0)(t)
+    else:
+        truth = np.stack([np.stack([np.interp(t, idx, truth_s[:, m, d]) for d in range(3)], axis=1)
+                          for m in range(truth_s.shape[1])], axis=1)
+    irr = np.stack([np.interp(t, idx, irr_s[:, c]) for c in range(irr_s.shape[1])], axis=1) \
+        if irr_s.shape[1] else np.empty((T, 0))
+    right = np.clip(np.searchsorted(idx, t, side="left"), 0, len(idx) - 1)
+    left = np.clip(right - (idx[right] > t), 0, len(idx) - 1)
+    converged = conv_s[left] & conv_s[right]
+    return truth, irr, converged
+
+
 def _upsample(x: np.ndarray, k: int) -> np.ndarray:
     """(T, n) at rate r -> (T k, n) at rate k r, linear between samples, held after the last."""
     T = len(x)
@@ -263,17 +332,20 @@ def simulate_episode(robot: str = "joint", *, duration_s: float = 10.0, seed: in
     act = actuation_sequence(models.actuation, sim.n_chambers, duration_s, rate, s_act, sequence=sequence)
     T = len(act.times)
     optics = _optics_fn(models.layout, sim) if ep["optics"] else None
+    solve_idx = _solve_frames(act.pressures, rate, _mechanics_rate(models.kind, ep),
+                              float(ep["mechanics_max_change_kPa"]) * 1e3)
     n_markers = len(models.layout_names)
-    truth = np.empty((T, n_markers, 3))
-    converged = np.zeros(T, dtype=bool)
-    irr = np.empty((T, len(models.layout.channels))) if optics else np.empty((T, 0))
-    for i in range(T):
-        converged[i] = sim.step(act.pressures[i], float(act.payload_kg[i]), act.force[i], act.force_point)
-        truth[i] = sim.markers()
+    truth_s = np.empty((len(solve_idx), n_markers, 3))
+    conv_s = np.zeros(len(solve_idx), dtype=bool)
+    irr_s = np.empty((len(solve_idx), len(models.layout.channels))) if optics else np.empty((len(solve_idx), 0))
+    for j, i in enumerate(solve_idx):
+        conv_s[j] = sim.step(act.pressures[i], float(act.payload_kg[i]), act.force[i], act.force_point)
+        truth_s[j] = sim.markers()
         if optics is not None:
-            irr[i] = optics(sim.meshes(), sim.poses())
-        if progress is not None and (i % 50 == 0 or i == T - 1):
-            progress(i + 1, T)
+            irr_s[j] = optics(sim.meshes(), sim.poses())
+        if progress is not None and (j % 50 == 0 or j == len(solve_idx) - 1):
+            progress(j + 1, len(solve_idx))
+    truth, irr, converged = _to_frames(solve_idx, T, truth_s, irr_s, conv_s)
     n_bad = int((~converged).sum())
     if n_bad:
         log.warning("%s episode %d: %d of %d frames did not converge (written as marker gaps)",
@@ -315,6 +387,7 @@ def simulate_episode(robot: str = "joint", *, duration_s: float = 10.0, seed: in
         "sequence": sequence,
         "duration_s": float(duration_s),
         "nonconverged_frames": n_bad,
+        "mechanics_rate_hz": _mechanics_rate(models.kind, ep),
         "robot_to_lab": moc.robot_to_lab.tolist(),
         "softsense_version": __version__,
         "provenance": provenance(tool="softsense.synth.simulate_episode", config=public_cfg, seed=int(seed),

@@ -347,6 +347,8 @@ def configure_finetune(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--strategy", default="adapter", choices=("full", "heads", "adapter"))
     parser.add_argument("--epochs", type=int, default=30)
     parser.add_argument("--lr", type=float, default=None, help="learning rate (default per strategy)")
+    parser.add_argument("--min-steps", type=int, default=300,
+                        help="at least this many optimiser steps (more epochs for small data; default 300)")
     parser.add_argument("--val-fraction", type=float, default=0.2)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", required=True, metavar="DIR", help="model directory to write")
@@ -387,7 +389,7 @@ def run_finetune(args: argparse.Namespace) -> int:
     before = evaluate_model((est, minfo), ds, "test") if has_test else None
     with _fit_progress(f"finetune ({args.strategy})", not args.no_progress) as cb:
         ft, summ = finetune(est, tr.x[idx], tr.y[idx], strategy=args.strategy, epochs=args.epochs, lr=args.lr,
-                            seed=args.seed, X_val=None if vidx is None else va.x[vidx],
+                            seed=args.seed, min_steps=args.min_steps, X_val=None if vidx is None else va.x[vidx],
                             Y_val=None if vidx is None else va.y[vidx], progress=cb)
     keep = ("robot", "channels", "channel_units", "sensor_rate", "marker_rate", "window", "target_type", "grid",
             "target_names", "layout_id")
@@ -398,6 +400,7 @@ def run_finetune(args: argparse.Namespace) -> int:
         "tool": "softsense finetune",
         "config": {"pretrained": str(args.model), "captures": list(args.captures), "test": list(args.test),
                    "fraction": args.fraction, "strategy": args.strategy, "epochs": args.epochs, "lr": summ.lr,
+                   "min_steps": args.min_steps, "epochs_run": summ.epochs,
                    "seed": args.seed, "val_fraction": args.val_fraction},
         "training": {"finetune_of": str(args.model), "n_finetune_frames": int(idx.size)},
         "metrics": {**_metrics_of(results), **({"test_before_finetune": _metrics_of([before])["test"]}

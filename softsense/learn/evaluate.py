@@ -6,7 +6,9 @@
   degrees, wrapped into [0, 180]), the geodesic angle between predicted and captured rotation
   (degrees) and the length of the translation error (mm).
 * membrane (``target_type = "bezier"``, ``y`` = control points flattened row-major, m): the
-  distance in mm between every captured marker and its (u, v) point on the predicted surface.
+  distance in mm between every captured marker and its (u, v) point on the predicted surface
+  (``surface_mm``), and between the predicted and the fitted surface at that (u, v)
+  (``pred_vs_fit_mm``, the error the paper's colour maps show).
 
 For reference the *fitting* error of the captured targets is reported too (``fit_mm``):
 membrane, the captured marker vs its (u, v) point on the surface fitted to the captured
@@ -37,6 +39,7 @@ from softsense.shape.metrics import (
     surface_error_mm,
     translation_error_mm,
 )
+from softsense.shape.bezier import bezier_evaluate
 
 __all__ = [
     "RIGID_METRICS",
@@ -57,7 +60,7 @@ RESULT_FORMAT = "softsense-evaluation"
 #: per-frame error keys of a rigid target, in report order (unit in the name)
 RIGID_METRICS = ("yaw_deg", "pitch_deg", "roll_deg", "geodesic_deg", "translation_mm", "fit_mm")
 #: per-frame error keys of a Bezier target
-BEZIER_METRICS = ("surface_mm", "fit_mm")
+BEZIER_METRICS = ("surface_mm", "pred_vs_fit_mm", "fit_mm")
 #: the metrics a model comparison shows per target type (prediction errors, not fit)
 HEADLINE = {"rigid": ("yaw_deg", "pitch_deg", "roll_deg", "translation_mm"), "bezier": ("surface_mm",)}
 
@@ -103,7 +106,10 @@ def shape_errors(target_type: str, y_pred: np.ndarray, y_true: np.ndarray, *,
     -------
     dict of float64 arrays. rigid: ``yaw_deg``, ``pitch_deg``, ``roll_deg``, ``geodesic_deg``,
     ``translation_mm`` each (N,), and ``fit_mm`` (N, 3) when markers are given; bezier:
-    ``surface_mm`` (N, M) and ``fit_mm`` (N, M), NaN where a marker is missing.
+    ``surface_mm`` (N, M) captured marker to predicted surface, ``fit_mm`` (N, M) captured
+    marker to fitted surface, ``pred_vs_fit_mm`` (N, M) predicted to fitted surface at the
+    marker's (u, v) (the learning error without the parameterisation error); NaN where a
+    marker is missing.
     """
     y_pred = np.asarray(y_pred, dtype=np.float64)
     y_true = np.asarray(y_true, dtype=np.float64)
@@ -130,8 +136,12 @@ def shape_errors(target_type: str, y_pred: np.ndarray, y_true: np.ndarray, *,
         uv = np.asarray(uv, dtype=np.float64)
         if mk.ndim != 3 or mk.shape[0] != y_true.shape[0] or mk.shape[1] != uv.shape[0]:
             raise LayoutMismatchError(f"markers {mk.shape} do not match targets {y_true.shape} and uv {uv.shape}")
-        out["surface_mm"] = surface_error_mm(_ctrl(y_pred, grid), uv, mk)
-        out["fit_mm"] = surface_error_mm(_ctrl(y_true, grid), uv, mk)
+        cp, ct = _ctrl(y_pred, grid), _ctrl(y_true, grid)
+        out["surface_mm"] = surface_error_mm(cp, uv, mk)
+        out["fit_mm"] = surface_error_mm(ct, uv, mk)
+        # learning error alone: predicted vs fitted surface at the markers' (u, v)
+        out["pred_vs_fit_mm"] = surface_error_mm(cp, uv, bezier_evaluate(ct, uv))
+        out["pred_vs_fit_mm"][~np.isfinite(mk).all(axis=-1)] = np.nan
         return out
     raise ConfigError(f"unknown target type {target_type!r} (expected 'rigid' or 'bezier')")
 
@@ -153,7 +163,7 @@ class EvaluationResult(NamedTuple):
     channels : sensor channels the model used, in order
     errors : metric -> per-frame float64 errors (units in the key): rigid ``yaw_deg``,
         ``pitch_deg``, ``roll_deg``, ``geodesic_deg``, ``translation_mm`` (N,) and ``fit_mm``
-        (N, 3); bezier ``surface_mm`` and ``fit_mm`` (N, M)
+        (N, 3); bezier ``surface_mm``, ``pred_vs_fit_mm`` and ``fit_mm`` (N, M)
     summary : metric -> ErrorSummary over all finite values of ``errors[metric]``
     y_pred : (N, D) float64 predicted targets, SI, robot frame
     y_true : (N, D) float64 captured targets

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import copy
 import logging
+import math
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -106,7 +107,7 @@ def _adapter_module(inner, n_channels: int):
 def finetune(estimator: Any, X: np.ndarray, Y: np.ndarray, *, strategy: str = "adapter",
              epochs: int = 30, lr: float | None = None, batch_size: int = 256, patience: int = 8,
              seed: int = 0, X_val: np.ndarray | None = None, Y_val: np.ndarray | None = None,
-             progress=None) -> tuple[Any, FinetuneSummary]:
+             min_steps: int = 0, progress=None) -> tuple[Any, FinetuneSummary]:
     """Adapt a fitted torch estimator to new data; the input estimator is not modified.
 
     Parameters
@@ -120,6 +121,8 @@ def finetune(estimator: Any, X: np.ndarray, Y: np.ndarray, *, strategy: str = "a
     batch_size, patience, seed : minibatch size, early-stopping patience (with validation
         data), seed of the minibatch order
     X_val, Y_val : optional validation data (early stopping, best epoch)
+    min_steps : at least this many optimiser steps: with few samples (one minibatch per
+        epoch) ``epochs`` is raised to ``ceil(min_steps / batches per epoch)``
     progress : callable(FitProgress) after each epoch
 
     Returns
@@ -160,6 +163,7 @@ def finetune(estimator: Any, X: np.ndarray, Y: np.ndarray, *, strategy: str = "a
             raise LayoutMismatchError(f"validation targets must be (N, {spec.dim}), got {Yv.shape}")
         val = (torch.from_numpy(est._normalise_x(Xv)), torch.from_numpy(est._normalise_y(Yv).astype(np.float32)))
     lr = float(DEFAULT_LR[strategy] if lr is None else lr)
+    epochs = max(int(epochs), math.ceil(int(min_steps) / math.ceil(X.shape[0] / int(batch_size))))
     info = dict(getattr(est, "training_info_", {}) or {})
     w = np.asarray(info.get("loss_weights") or np.ones(spec.dim), dtype=np.float32)
     if w.shape != (spec.dim,):

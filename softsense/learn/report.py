@@ -58,6 +58,7 @@ METRIC_LABELS = {
     "geodesic_deg": "rotation angle error (deg)",
     "translation_mm": "translation error (mm)",
     "surface_mm": "marker-to-surface distance (mm)",
+    "pred_vs_fit_mm": "predicted vs fitted surface at the markers (mm)",
     "fit_mm": "fitting error of the captured targets (mm)",
 }
 
@@ -103,10 +104,16 @@ def json_text(obj: Any) -> str:
     return json.dumps(_jsonable(json.loads(to_json(obj))), indent=1, sort_keys=True)
 
 
-def save_figure(fig, path: str | Path) -> Path:
-    """Save a matplotlib Figure as PNG (dpi 120)."""
+def save_figure(fig, path: str | Path, description: str | None = None) -> Path:
+    """Save a matplotlib Figure as PNG (dpi 120); the softsense version (and ``description``,
+    e.g. the provenance JSON) go into the PNG text chunks."""
+    from softsense import __version__
+
     path = Path(path)
-    fig.savefig(path, format="png", dpi=120, bbox_inches="tight")
+    meta = {"Software": f"softsense {__version__}"}
+    if description:
+        meta["Description"] = description
+    fig.savefig(path, format="png", dpi=120, bbox_inches="tight", metadata=meta)
     return path
 
 
@@ -282,31 +289,38 @@ def fig_timeseries(result: Any, episode: str | None = None, n_points: int = 4):
 
 
 def fig_membrane_map(result: Any):
-    """Per-marker mean surface error (mm), drawn at the markers' (u, v) on the patch."""
+    """Per-marker mean errors (mm) drawn at the markers' (u, v) on the patch: captured marker to
+    predicted surface, and predicted vs fitted surface (the paper's colour map)."""
     if result.target_type != "bezier" or result.uv is None:
         raise ConfigError("the membrane error map needs a Bezier result with marker (u, v)")
-    e = np.nanmean(result.errors["surface_mm"], axis=0)
+    keys = [k for k in ("surface_mm", "pred_vs_fit_mm") if k in result.errors]
     uv = result.uv
-    fig = _figure(5.2, 4.4)
-    ax = fig.subplots()
+    fig = _figure(5.0 * len(keys), 4.3)
+    axes = np.atleast_1d(fig.subplots(1, len(keys), squeeze=False)[0])
     us, vs = np.unique(uv[:, 0].round(9)), np.unique(uv[:, 1].round(9))
-    if us.size * vs.size == uv.shape[0]:
-        img = np.full((vs.size, us.size), np.nan)
-        iu = np.searchsorted(us, uv[:, 0].round(9))
-        iv = np.searchsorted(vs, uv[:, 1].round(9))
-        img[iv, iu] = e
-        du = (us[1] - us[0]) / 2 if us.size > 1 else 0.5
-        dv = (vs[1] - vs[0]) / 2 if vs.size > 1 else 0.5
-        im = ax.imshow(img, origin="lower", cmap="viridis",
-                       extent=(us[0] - du, us[-1] + du, vs[0] - dv, vs[-1] + dv))
-        for k in range(uv.shape[0]):
-            ax.text(uv[k, 0], uv[k, 1], f"{e[k]:.1f}", ha="center", va="center", fontsize=6, color="w")
-    else:
-        im = ax.scatter(uv[:, 0], uv[:, 1], c=e, s=200, marker="s", cmap="viridis")
-    fig.colorbar(im, ax=ax, label="mean marker-to-surface distance (mm)")
-    ax.set_xlabel("u (robot x)")
-    ax.set_ylabel("v (robot y)")
-    ax.set_title(f"membrane error map, {result.label}, {result.split} split", fontsize=10)
+    regular = us.size * vs.size == uv.shape[0]
+    for ax, key in zip(axes, keys):
+        with np.errstate(invalid="ignore"):
+            e = np.nanmean(result.errors[key], axis=0)
+        if regular:
+            img = np.full((vs.size, us.size), np.nan)
+            img[np.searchsorted(vs, uv[:, 1].round(9)), np.searchsorted(us, uv[:, 0].round(9))] = e
+            du = (us[1] - us[0]) / 2 if us.size > 1 else 0.5
+            dv = (vs[1] - vs[0]) / 2 if vs.size > 1 else 0.5
+            im = ax.imshow(img, origin="lower", cmap="viridis",
+                           extent=(us[0] - du, us[-1] + du, vs[0] - dv, vs[-1] + dv))
+            hi = np.nanmax(e) if np.isfinite(e).any() else 0.0
+            for k in range(uv.shape[0]):
+                ax.text(uv[k, 0], uv[k, 1], f"{e[k]:.1f}", ha="center", va="center", fontsize=6,
+                        color="k" if e[k] > 0.7 * hi else "w")
+        else:
+            im = ax.scatter(uv[:, 0], uv[:, 1], c=e, s=200, marker="s", cmap="viridis")
+        fig.colorbar(im, ax=ax, label="mean distance (mm)")
+        ax.set_xlabel("u (robot x)")
+        ax.set_ylabel("v (robot y)")
+        ax.set_title("captured marker to predicted surface" if key == "surface_mm"
+                     else "predicted vs fitted surface", fontsize=9)
+    fig.suptitle(f"membrane per-marker mean error, {result.label}, {result.split} split", fontsize=10)
     return fig
 
 
@@ -354,18 +368,19 @@ def write_report(results: Sequence[Any], out_dir: str | Path, *, title: str = "s
                                "model_type": r.model_type, "robot": r.robot, "split": r.split} for r in res])
     headers, rows = _summary_rows(res)
     figs: list[tuple[str, str]] = []
+    desc = to_json(prov)
     with atomic_dir(out_dir) as tmp:
-        save_figure(fig_comparison(res), tmp / "comparison.png")
+        save_figure(fig_comparison(res), tmp / "comparison.png", desc)
         figs.append(("Model comparison: mean error per metric", "comparison.png"))
         for robot in dict.fromkeys(r.robot for r in res):
             best = best_result(res, robot)
-            save_figure(fig_histograms(best), tmp / f"hist_{robot}.png")
+            save_figure(fig_histograms(best), tmp / f"hist_{robot}.png", desc)
             figs.append((f"{robot}: error histograms ({best.label})", f"hist_{robot}.png"))
-            save_figure(fig_timeseries(best), tmp / f"timeseries_{robot}.png")
+            save_figure(fig_timeseries(best), tmp / f"timeseries_{robot}.png", desc)
             figs.append((f"{robot}: predicted vs captured over a {best.split} episode ({best.label})",
                          f"timeseries_{robot}.png"))
             if best.target_type == "bezier" and best.uv is not None:
-                save_figure(fig_membrane_map(best), tmp / "membrane_error_map.png")
+                save_figure(fig_membrane_map(best), tmp / "membrane_error_map.png", desc)
                 figs.append((f"membrane: per-marker mean error ({best.label})", "membrane_error_map.png"))
         md = [f"# {title}", "",
               f"softsense {prov['softsense_version']}, created {prov['created_utc']}, seed {seed}.", "",

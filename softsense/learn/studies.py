@@ -24,6 +24,7 @@ model, SVR on at most 5 000 samples); ``epochs`` and ``max_train`` trade time fo
 from __future__ import annotations
 
 import logging
+import math
 import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -189,7 +190,7 @@ def _fit_arrays(model_type: str, x, y, xv, yv, spec, *, epochs, seed, params=Non
 
 def _metric_keys(target_type: str) -> tuple[str, ...]:
     return ("yaw_deg", "pitch_deg", "roll_deg", "geodesic_deg", "translation_mm") if target_type == "rigid" \
-        else ("surface_mm",)
+        else ("surface_mm", "pred_vs_fit_mm")
 
 
 def _metric_cells(r: EvaluationResult) -> dict[str, Any]:
@@ -216,12 +217,13 @@ def _datasets(datasets: Sequence[Any]) -> list[Dataset]:
 
 
 def _cols(rows: Sequence[Mapping[str, Any]], first: Sequence[str]) -> list[str]:
+    """Table columns: ``first``, then every other key in order of appearance, fit errors last."""
     cols = list(first)
     for r in rows:
         for k in r:
             if k not in cols:
                 cols.append(k)
-    return cols
+    return [c for c in cols if not c.startswith("fit_mm")] + [c for c in cols if c.startswith("fit_mm")]
 
 
 # ----------------------------------------------------------------------------- studies
@@ -326,6 +328,7 @@ def study_grid(source: Sequence[Any], *, grids: Sequence[Sequence[int] | str] = 
         rows.append({"grid": f"{g[0]}x{g[1]}", "n_ctrl": g[0] * g[1], "model": model_type,
                      "fit_mm mean": r.summary["fit_mm"].mean, "fit_mm std": r.summary["fit_mm"].std,
                      "surface_mm mean": r.summary["surface_mm"].mean, "surface_mm std": r.summary["surface_mm"].std,
+                     "pred_vs_fit_mm mean": r.summary["pred_vs_fit_mm"].mean,
                      "n_test_frames": r.n_frames})
     config = {"grids": [list(d.info.grid) for d in dss], "model_type": model_type, "window": window,
               "val_fraction": val_fraction, "epochs": epochs, "max_train": max_train, "seed": seed, "split": split}
@@ -335,7 +338,7 @@ def study_grid(source: Sequence[Any], *, grids: Sequence[Sequence[int] | str] = 
 def study_transfer(sim: Any, real: Any, *, fractions: Sequence[float] = (0.01, 0.05, 0.2, 1.0),
                    model_type: str = "fnn", strategies: Sequence[str] = ("adapter", "heads", "full"),
                    epochs: int | None = 30, finetune_epochs: int = 30, max_train: int | None = 20000,
-                   seed: int = 0, params: Mapping[str, Any] | None = None,
+                   min_steps: int = 300, seed: int = 0, params: Mapping[str, Any] | None = None,
                    progress: StudyProgress | None = None, num_threads: int | None = None) -> StudyResult:
     """Test error on the "real" robot against the fraction of real training data used.
 
@@ -350,6 +353,9 @@ def study_transfer(sim: Any, real: Any, *, fractions: Sequence[float] = (0.01, 0
     strategies : fine-tuning strategies compared with training from scratch
     epochs : pre-training / from-scratch epochs; finetune_epochs : fine-tuning epochs
     params : further hyper-parameters of the pre-trained and the from-scratch models
+    min_steps : every model trained on a fraction of the real data (from scratch or fine-tuned)
+        gets at least this many optimiser steps (its epochs are raised when the fraction is
+        small), so that small fractions are not simply under-trained
 
     Rows: ``method`` = ``pretrained (no adaptation)`` (fraction 0), ``from scratch``,
     ``fine-tuned (<strategy>)``; errors on the real test split.
@@ -394,14 +400,19 @@ def study_transfer(sim: Any, real: Any, *, fractions: Sequence[float] = (0.01, 0
         x, y = rtr.x[idx], rtr.y[idx]
         xv, yv = (rva.x[vidx], rva.y[vidx]) if vidx.size else (None, None)
         _tick(progress, f"from scratch, {f:g} of the real data", done, total)
-        est = _fit_arrays(model_type, x, y, xv, yv, spec, epochs=epochs, seed=seed, params=params,
+        p = dict(params or {})
+        batches = math.ceil(x.shape[0] / int(p.get("batch_size", 256)))
+        ep = max(int(epochs or 60), math.ceil(min_steps / batches))
+        p["patience"] = max(int(p.get("patience", 8)), math.ceil(8 * ep / int(epochs or 60)))
+        est = _fit_arrays(model_type, x, y, xv, yv, spec, epochs=ep, seed=seed, params=p,
                           num_threads=num_threads)
         done += 1
         record("from scratch", f, int(idx.size), est, {"method": "scratch", "fraction": f})
         for s in strategies:
             _tick(progress, f"fine-tune ({s}), {f:g} of the real data", done, total)
-            ft, summ = finetune(pre.estimator, x, y, strategy=s, epochs=finetune_epochs, seed=seed,
-                                X_val=xv, Y_val=yv)
+            ft_epochs = max(int(finetune_epochs), math.ceil(min_steps / batches))
+            ft, summ = finetune(pre.estimator, x, y, strategy=s, epochs=ft_epochs, seed=seed, X_val=xv, Y_val=yv,
+                                patience=max(8, math.ceil(8 * ft_epochs / int(finetune_epochs))))
             done += 1
             record(f"fine-tuned ({s})", f, int(idx.size), ft, {"method": f"finetune-{s}", "fraction": f,
                                                               "finetune_epochs": summ.epochs})
@@ -412,7 +423,7 @@ def study_transfer(sim: Any, real: Any, *, fractions: Sequence[float] = (0.01, 0
         notes.append(f"the pre-trained model on the simulated test split: mean {key} {rs.summary[key].mean:.3f}")
     config = {"sim": s_ds.path, "real": r_ds.path, "fractions": fr, "model_type": model_type,
               "strategies": list(strategies), "epochs": epochs, "finetune_epochs": finetune_epochs,
-              "max_train": max_train, "seed": seed, "params": dict(params or {})}
+              "max_train": max_train, "min_steps": min_steps, "seed": seed, "params": dict(params or {})}
     return StudyResult("transfer", _cols(rows, ["method", "fraction", "n_real_frames"]), rows, results, config, notes)
 
 
@@ -527,6 +538,9 @@ def _plot(study: StudyResult):
             if zero:
                 ax.axhline(zero[0][f"{m} mean"], color="0.4", ls="--", label="pre-trained, no adaptation")
             ax.set_xscale("log")
+            pcts = sorted({100 * r["fraction"] for r in study.rows if r["fraction"] > 0})
+            ax.set_xticks(pcts, [f"{p:g}%" for p in pcts])
+            ax.minorticks_off()
             ax.set_xlabel("real training data (% of the real training split)")
             ax.set_ylabel(f"mean {label}")
             ax.set_ylim(bottom=0)
@@ -574,10 +588,11 @@ def write_study(study: StudyResult, out_dir: str | Path, *, seed: int | None = N
     prov = provenance(tool=f"softsense study {study.name}", config=study.config,
                       seed=study.config.get("seed", seed))
     with atomic_dir(out_dir) as tmp:
-        save_figure(_plot(study), tmp / f"{study.name}.png")
+        desc = json_text(prov)
+        save_figure(_plot(study), tmp / f"{study.name}.png", desc)
         extra = _extra_plots(study)
         for name, fig in extra:
-            save_figure(fig, tmp / name)
+            save_figure(fig, tmp / name, desc)
         md = [f"# softsense study: {study.name}", "",
               f"softsense {prov['softsense_version']}, created {prov['created_utc']}, seed {prov['seed']}.", "",
               "Errors on the test split; rotation in degrees (z-y'-x'' angle differences, geodesic angle), "

@@ -5,15 +5,16 @@ A model directory (docs/architecture.md, "Model directory") holds ``model.json``
 
 * ``model.ts``: loaded with ``torch.jit.load``; input ``(B, W, C)`` float32 raw counts, output
   ``(B, D)`` float32 raw targets (normalisation baked in). torch is imported only here, on use.
-* ``weights.npz`` with ``model_type = "mvlr"`` (the documented minimum, read here):
-  ``coef (D, W*C)`` and ``intercept (D,)`` float64, applied to the window flattened
-  row-major (oldest sample first, channels fastest): ``y = coef @ x.ravel() + intercept``.
-  Optional arrays ``x_mean, x_std (C,)`` (then ``x`` is normalised per channel first) and
-  ``y_mean, y_std (D,)`` (then the output is de-normalised: ``y * y_std + y_mean``).
-* other ``weights.npz`` models (svr, svr-nystroem, ...): delegated to
-  ``softsense.learn.npz_predict`` (a numpy-only predictor) when that module exists; it must
-  provide ``load_npz_predictor(model_dir, spec_dict) -> callable((B, W, C) float32) -> (B, D)``.
-  After importing it we check no training module was pulled in.
+* ``weights.npz`` with ``model_type = "mvlr"`` (read here, no other module needed): ``coef
+  (D, W*C)`` and ``intercept (D,)``, applied to the window flattened row-major (oldest sample
+  first, channels fastest): ``y = coef @ x.ravel() + intercept``. If the npz holds
+  ``input_mean, input_std (C,)`` the window is standardised first, and with ``output_mean,
+  output_std (D,)`` the result is de-standardised (``y * output_std + output_mean``): the layout
+  ``softsense.learn`` writes (``softsense.learn.npz_predict``; checked equal in the tests).
+* other ``weights.npz`` models (svr, svr-nystroem): ``softsense.learn.npz_predict.predict_npz``
+  (numpy only), imported on use. Directories with ``weights.safetensors`` but no ``model.ts``:
+  ``softsense.learn.npz_predict.make_numpy_forward`` (fnn, lstm). After such an import we check
+  that no training module (``softsense.learn.models``/``training``) was pulled in.
 """
 
 from __future__ import annotations
@@ -158,7 +159,7 @@ def _load_torchscript(path: Path, spec: ModelSpec) -> Callable[[np.ndarray], np.
 def _load_mvlr(path: Path, spec: ModelSpec) -> Callable[[np.ndarray], np.ndarray]:
     try:
         with np.load(path, allow_pickle=False) as z:
-            arrays = {k: np.asarray(z[k], dtype=np.float64) for k in z.files}
+            arrays = {k: np.asarray(z[k], dtype=np.float64) for k in z.files if z[k].dtype.kind in "biuf"}
     except (OSError, ValueError) as exc:
         raise FormatError(path, f"cannot read npz: {exc}") from None
     for k in ("coef", "intercept"):
@@ -169,10 +170,10 @@ def _load_mvlr(path: Path, spec: ModelSpec) -> Callable[[np.ndarray], np.ndarray
     if coef.shape != (d, w * c) or icpt.shape != (d,):
         raise FormatError(path, f"coef {coef.shape} / intercept {icpt.shape}",
                           expected=f"coef ({d}, {w * c}), intercept ({d},)")
-    xm = arrays.get("x_mean")
-    xs = arrays.get("x_std")
-    ym = arrays.get("y_mean")
-    ys = arrays.get("y_std")
+    xm = arrays.get("input_mean")
+    xs = arrays.get("input_std")
+    ym = arrays.get("output_mean")
+    ys = arrays.get("output_std")
     coef_t = np.ascontiguousarray(coef.T)
 
     def fn(x: np.ndarray) -> np.ndarray:
@@ -187,17 +188,54 @@ def _load_mvlr(path: Path, spec: ModelSpec) -> Callable[[np.ndarray], np.ndarray
     return fn
 
 
-def _load_npz_predict(model_dir: Path, spec: ModelSpec) -> Callable[[np.ndarray], np.ndarray]:
+def _npz_predict_module(path: Path, what: str):
     try:
         mod = importlib.import_module("softsense.learn.npz_predict")
     except ImportError:
-        raise FormatError(model_dir / "weights.npz",
-                          f"model_type {spec.model_type!r} needs softsense.learn.npz_predict, which is not installed",
+        raise FormatError(path, f"{what} needs softsense.learn.npz_predict, which is not installed",
                           expected="model_type 'mvlr' or a TorchScript model.ts") from None
     bad = [m for m in _FORBIDDEN if m in sys.modules]
-    if bad:
+    if bad:  # pragma: no cover - npz_predict imports numpy only
         log.warning("softsense.learn.npz_predict imported training modules %s", bad)
-    return mod.load_npz_predictor(model_dir, spec.raw)
+    return mod
+
+
+def _load_npz_predict(path: Path, spec: ModelSpec) -> Callable[[np.ndarray], np.ndarray]:
+    mod = _npz_predict_module(path, f"model_type {spec.model_type!r}")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    except (OSError, ValueError) as exc:
+        raise FormatError(path, f"cannot read npz: {exc}") from None
+    fn = lambda x: mod.predict_npz(arrays, x)  # noqa: E731
+    _trial(fn, path, spec)
+    return fn
+
+
+def _trial(fn, path: Path, spec: ModelSpec) -> None:
+    """One prediction on a dummy window, so a malformed model fails at load, not live."""
+    try:
+        y = np.asarray(fn(np.full((1, spec.window, spec.n_channels), 512.0, np.float32)))
+    except (KeyError, ValueError, IndexError, TypeError) as exc:
+        raise FormatError(path, f"cannot predict with these weights: {exc!r}") from None
+    if y.size != spec.n_outputs:
+        raise FormatError(path, f"model gives {y.size} outputs", expected=f"{spec.n_outputs} for {spec.target_type}")
+
+
+def _load_safetensors(path: Path, spec: ModelSpec) -> Callable[[np.ndarray], np.ndarray]:
+    mod = _npz_predict_module(path, "a model without model.ts")
+    try:
+        from safetensors.numpy import load_file
+
+        arrays = load_file(str(path))
+    except Exception as exc:  # noqa: BLE001 - safetensors raises several types
+        raise FormatError(path, f"cannot read safetensors: {exc}") from None
+    try:
+        fn = mod.make_numpy_forward(arrays, spec.model_type)
+    except (KeyError, ValueError) as exc:
+        raise FormatError(path, f"cannot build a numpy predictor: {exc!r}") from None
+    _trial(fn, path, spec)
+    return fn
 
 
 def load_model(model_dir: str | Path) -> LiveModel:
@@ -209,14 +247,17 @@ def load_model(model_dir: str | Path) -> LiveModel:
     spec = _spec_from_json(model_dir / "model.json")
     ts = model_dir / "model.ts"
     npz = model_dir / "weights.npz"
+    st = model_dir / "weights.safetensors"
     if ts.is_file():
         fn, backend = _load_torchscript(ts, spec), "torchscript"
     elif npz.is_file() and spec.model_type == "mvlr":
         fn, backend = _load_mvlr(npz, spec), "mvlr"
     elif npz.is_file():
-        fn, backend = _load_npz_predict(model_dir, spec), "npz_predict"
+        fn, backend = _load_npz_predict(npz, spec), "npz_predict"
+    elif st.is_file():
+        fn, backend = _load_safetensors(st, spec), "numpy_forward"
     else:
-        raise FormatError(model_dir, "no model.ts or weights.npz in model directory")
+        raise FormatError(model_dir, "no model.ts, weights.npz or weights.safetensors in model directory")
     return LiveModel(spec, fn, model_dir, backend)
 
 
@@ -274,8 +315,10 @@ def write_standin_model(model_dir: str | Path, *, kind: str = "fnn", target_type
             "training": {"seed": seed, "epochs": 0, "note": "untrained stand-in"}, "metrics": {}}
     if kind == "mvlr":
         rng = np.random.default_rng(seed)
-        np.savez(model_dir / "weights.npz", coef=rng.normal(0, 0.05, (d, w * c)), intercept=np.zeros(d),
-                 x_mean=x_mean, x_std=x_std, y_mean=y_mean, y_std=y_std)
+        # the layout softsense.learn writes (softsense.learn.npz_predict)
+        np.savez(model_dir / "weights.npz", format=np.array("softsense-npz-model"), model_type=np.array("mvlr"),
+                 window=np.array(w), coef=rng.normal(0, 0.05, (d, w * c)), intercept=np.zeros(d),
+                 input_mean=x_mean, input_std=x_std, output_mean=y_mean, output_std=y_std)
     elif kind in ("fnn", "lstm"):
         _write_torch_standin(model_dir / "model.ts", kind, c, w, d, hidden, seed, target_type == "rigid",
                              x_mean, x_std, y_mean, y_std)

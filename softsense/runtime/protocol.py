@@ -289,12 +289,17 @@ class CsvDecoder:
     Parameters
     ----------
     n_channels : expected channel count, or None to take it from the first good line.
+    skip_first_line : discard bytes up to the first newline (and again after
+        :meth:`discard_partial`): a reader that connects mid-stream would otherwise take the
+        tail of a line, which may still parse, for a sample with fewer channels.
     """
 
     _MAX_LINE = 16 + 11 + 6 * MAX_CHANNELS + 8
 
-    def __init__(self, n_channels: int | None = None) -> None:
+    def __init__(self, n_channels: int | None = None, *, skip_first_line: bool = False) -> None:
         self.n_channels = n_channels
+        self.skip_first_line = skip_first_line
+        self._unsynced = skip_first_line
         self.channels: tuple[str, ...] | None = None
         self._buf = b""
         self._unwrap = _Unwrapper()
@@ -311,6 +316,7 @@ class CsvDecoder:
     def discard_partial(self) -> None:
         """Drop a buffered incomplete line; keep the sequence history."""
         self._buf = b""
+        self._unsynced = self.skip_first_line
 
     def reset(self) -> None:
         """Forget buffered bytes and the sequence history; keep counters."""
@@ -354,6 +360,15 @@ class CsvDecoder:
     def feed(self, data: bytes) -> list[Frame]:
         """Decode complete lines in ``data`` appended to the stream; never raises."""
         buf = self._buf + bytes(data)
+        if self._unsynced:
+            j = buf.find(b"\n")
+            if j < 0:
+                self._skipped += len(buf)
+                self._buf = b""
+                return []
+            self._skipped += j + 1
+            buf = buf[j + 1:]
+            self._unsynced = False
         lines = buf.split(b"\n")
         self._buf = lines.pop()
         if len(self._buf) > self._MAX_LINE:  # runaway garbage without newline

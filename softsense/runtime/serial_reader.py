@@ -129,7 +129,8 @@ class SerialReader:
         self.port = port
         self.baudrate = baudrate
         self.fmt = fmt
-        self.decoder = FrameDecoder(n_channels) if fmt == "binary" else CsvDecoder(n_channels)
+        self.decoder = (FrameDecoder(n_channels) if fmt == "binary"
+                        else CsvDecoder(n_channels, skip_first_line=True))  # we join mid-stream
         self.capacity = capacity
         self.ring: RingBuffer | None = RingBuffer(capacity, n_channels) if n_channels else None
         self.listeners: list[Listener] = list(listeners or [])

@@ -70,6 +70,8 @@ def test_bezier_errors_hand_computed():
                      markers=np.concatenate([mk, mk2]), uv=uv)
     np.testing.assert_allclose(e["surface_mm"][0], [1, 1, 1], atol=1e-9)
     np.testing.assert_allclose(e["fit_mm"][0], [2, 2, 2], atol=1e-9)
+    np.testing.assert_allclose(e["pred_vs_fit_mm"][0], [1, 1, 1], atol=1e-9)  # surfaces 1 mm apart
+    assert np.isnan(e["pred_vs_fit_mm"][1, 1])
     assert np.isnan(e["surface_mm"][1, 1])
     r = evaluate_arrays(y_pred2, np.concatenate([y_true] * 2), target_type="bezier", robot="membrane",
                         grid=(2, 2), markers=np.concatenate([mk, mk2]), uv=uv)

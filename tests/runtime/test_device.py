@@ -121,3 +121,18 @@ def test_burst_catch_up_keeps_schedule():
     assert dev.stats.bursts > 0
     # frames scheduled = floor(elapsed_at_last_iteration * rate) + 1: never more than the clock allows
     assert total <= int(elapsed * 1000) + 1
+
+
+def test_replay_of_a_recorded_sensor_log(tmp_path):
+    from softsense.capture import SensorLogWriter, read_capture
+    from softsense.runtime.commands import main
+
+    vals = SyntheticSource(12, seed=9).block(0, 50)
+    path = tmp_path / "rec.sensorlog"
+    with SensorLogWriter(path, [f"LDR{i + 1:02d}" for i in range(12)], rate=1000.0) as w:
+        for k, v in enumerate(vals):
+            w.append(k * 1e-3, k * 1000, k, v)
+    src = ReplaySource(read_capture(path))
+    np.testing.assert_array_equal(src.next_block(60), vals[np.arange(60) % 50])
+    # the CLI streams it
+    assert main(["device", "joint", "--replay", str(path), "--duration", "0.2"]) == 0

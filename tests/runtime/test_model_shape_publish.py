@@ -27,6 +27,7 @@ def _windows(seed=0, b=5):
     return np.random.default_rng(seed).uniform(200, 800, (b, 10, 12)).astype(np.float32)
 
 
+@pytest.mark.filterwarnings("ignore::DeprecationWarning")
 def test_torchscript_fnn_matches_numpy_forward(model_dirs):
     import torch
 
@@ -58,9 +59,19 @@ def test_mvlr_npz(model_dirs):
     with np.load(model_dirs["mvlr_rigid"] / "weights.npz") as z:
         a = {k: z[k] for k in z.files}
     x = _windows(2)
-    xn = (x.astype(np.float64) - a["x_mean"]) / a["x_std"]
-    y = (xn.reshape(5, -1) @ a["coef"].T + a["intercept"]) * a["y_std"] + a["y_mean"]
+    xn = (x.astype(np.float64) - a["input_mean"]) / a["input_std"]
+    y = (xn.reshape(5, -1) @ a["coef"].T + a["intercept"]) * a["output_std"] + a["output_mean"]
     np.testing.assert_allclose(m.predict(x), y, rtol=1e-10)
+
+
+def test_mvlr_matches_learn_npz_predict(model_dirs):
+    """The runtime's own MVLR reading equals softsense.learn's numpy predictor on the same npz."""
+    npz_predict = pytest.importorskip("softsense.learn.npz_predict")
+    m = load_model(model_dirs["mvlr_bezier"])
+    with np.load(model_dirs["mvlr_bezier"] / "weights.npz") as z:
+        a = {k: z[k] for k in z.files}
+    x = _windows(3)
+    np.testing.assert_allclose(m.predict(x), npz_predict.predict_npz(a, x), rtol=1e-12)
 
 
 def test_bad_model_dirs(tmp_path, model_dirs):
@@ -71,18 +82,15 @@ def test_bad_model_dirs(tmp_path, model_dirs):
         load_model(tmp_path)
     meta = json.loads((model_dirs["mvlr_rigid"] / "model.json").read_text())
     (tmp_path / "model.json").write_text(json.dumps(meta))
-    with pytest.raises(FormatError, match="no model.ts or weights.npz"):
+    with pytest.raises(FormatError, match="no model.ts, weights.npz"):
         load_model(tmp_path)
     np.savez(tmp_path / "weights.npz", coef=np.zeros((3, 4)), intercept=np.zeros(3))
     with pytest.raises(FormatError, match="coef"):
         load_model(tmp_path)
     meta["model_type"] = "svr"
     (tmp_path / "model.json").write_text(json.dumps(meta))
-    try:
-        import softsense.learn.npz_predict  # noqa: F401
-    except ImportError:
-        with pytest.raises(FormatError, match="npz_predict"):
-            load_model(tmp_path)
+    with pytest.raises(FormatError):  # svr arrays missing (or npz_predict absent): fails at load
+        load_model(tmp_path)
     m = load_model(model_dirs["fnn_rigid"])
     with pytest.raises(ValueError):
         m.predict(np.zeros((2, 10, 11)))

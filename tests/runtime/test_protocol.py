@@ -219,3 +219,16 @@ def test_csv_mode():
 def test_csv_garbage_never_raises(data):
     CsvDecoder().feed(data)
     CsvDecoder(12).feed(data)
+
+
+def test_csv_skip_first_line_when_joining_mid_stream():
+    tail = encode_csv_line(7, 7000, list(range(12)))[-8:]  # "9,10,11\n": parses as 1 channel
+    assert tail.count(b",") >= 1
+    data = tail + encode_csv_line(8, 8000, list(range(12)))
+    assert [len(f.values) for f in CsvDecoder().feed(data)][0] < 12  # the hazard
+    dec = CsvDecoder(skip_first_line=True)
+    out = [f for i in range(len(data)) for f in dec.feed(data[i:i + 1])]
+    assert [(f.seq, len(f.values)) for f in out] == [(8, 12)]
+    assert dec.stats.bytes_skipped == len(tail)
+    dec.discard_partial()  # a reconnect: skip to the next newline again
+    assert dec.feed(b"5,11\n" + encode_csv_line(9, 9000, list(range(12))))[0].seq == 9
