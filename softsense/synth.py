@@ -49,6 +49,8 @@ __all__ = [
     "make_config",
     "simulate_episode",
     "episode_seed",
+    "StaticResponse",
+    "static_response",
 ]
 
 log = logging.getLogger(__name__)
@@ -395,3 +397,46 @@ def simulate_episode(robot: str = "joint", *, duration_s: float = 10.0, seed: in
     }
     capture = Capture(markers=markers, analogs=analogs, metadata=meta)
     return EpisodeResult(capture, truth, converged, irr)
+
+
+class StaticResponse(NamedTuple):
+    """Noise-free sensor readings at static equilibria.
+
+    pressures : (P, n) float64, Pa, the chamber pressures of each equilibrium
+    lux : (P, C) float64, illuminance at the LDR faces
+    counts : (P, C) float64, steady-state ADC counts (no noise), channel order of ``channels``
+    channels : the C channel names
+    converged : (P,) bool
+    """
+
+    pressures: np.ndarray
+    lux: np.ndarray
+    counts: np.ndarray
+    channels: tuple[str, ...]
+    converged: np.ndarray
+
+
+def static_response(robot: str, pressures: np.ndarray, *, overrides: Mapping[str, Any] | None = None,
+                    payload_kg: float = 0.0) -> StaticResponse:
+    """Sensor readings of a robot held at each row of ``pressures`` ((P, n) Pa), each solve warm
+    started from the previous one: the sensitivity of every LDR to every chamber, without noise."""
+    from softsense.optics.layout import ldr_model_from_layout
+    from softsense.optics.ldr import simulate_sensors
+
+    cfg = make_config(robot, overrides)
+    models = _build(cfg)
+    sim = _JointSim(models.mech) if models.kind == "joint" else _MembraneSim(models.mech)
+    optics = _optics_fn(models.layout, sim)
+    P = np.atleast_2d(np.asarray(pressures, dtype=np.float64))
+    lux = np.empty((len(P), len(models.layout.channels)))
+    ok = np.zeros(len(P), dtype=bool)
+    for i, p in enumerate(P):
+        ok[i] = sim.step(p, payload_kg, np.zeros(3), np.zeros(3))
+        lux[i] = optics(sim.meshes(), sim.poses())
+    ldr = ldr_model_from_layout(models.layout)
+    counts = np.empty_like(lux)
+    for i in range(len(P)):
+        # from the steady state at this light level: noise-free, so the reading is exact
+        trace = simulate_sensors(ldr, np.repeat(lux[i:i + 1], 2, axis=0), 100.0, 100.0, seed=None)
+        counts[i] = trace.counts[-1]
+    return StaticResponse(P, lux, counts, tuple(models.layout.channels), ok)

@@ -304,7 +304,7 @@ def _multilinear(pre: tuple, c: np.ndarray) -> np.ndarray:
         idx = idx * len(ax) + i
         tt[:, d] = (x - ax[i]) / (ax[i + 1] - ax[i])
     w = np.where(corners[None], tt[:, None, :], 1.0 - tt[:, None, :]).prod(axis=2)  # (B, 2^D)
-    return np.einsum("bk,bkc->bc", w, flat[np.arange(B)[:, None], idx[:, None] + offsets[None]])
+    return np.einsum("bk,bkc->bc", w, flat[np.arange(B)[:, None], idx[:, None] + offsets[None]]), idx
 
 
 # ----------------------------------------------------------------------------------------------
@@ -387,6 +387,7 @@ class OpticsTables:
     sensors: Mapping[str, np.ndarray]
     bodies: tuple[str, ...]
     info: BuildInfo
+    layout: SensorLayout | None = dataclasses.field(default=None, repr=False)
     _logs: dict = dataclasses.field(init=False, repr=False)  # precomputed lookup arrays
 
     def __post_init__(self) -> None:
@@ -399,6 +400,18 @@ class OpticsTables:
             strides = np.array([int(np.prod(shape[d + 1:])) for d in range(len(shape))], dtype=np.int64)
             cn = _corners(len(shape))
             pre[name] = (tab.axes, arr.reshape(3, -1, arr.shape[-1]), cn @ strides, cn == 1)
+        # cells of the visibility grid with a partly occluded corner: interpolating a step is
+        # unreliable there, so lookups in them ray-cast that bellows' direct term exactly
+        shape = lv.shape[1:-1]
+        occ = (lv.min(axis=-1) < 1.0 - 1e-9).reshape(3, -1)  # (3, N) node has an occluded ray
+        axes_v, _, offs, _ = pre["vis"]
+        mixed = np.zeros_like(occ)
+        base = np.stack(np.meshgrid(*[np.arange(n - 1) for n in shape], indexing="ij"), -1).reshape(-1, len(shape))
+        lin0 = base @ np.array([int(np.prod(shape[d + 1:])) for d in range(len(shape))], dtype=np.int64)
+        mixed[:, lin0] = occ[:, lin0[:, None] + offs[None]].any(axis=2)
+        pre["mixed"] = mixed  # (3, N) indexed by the cell's lower corner
+        pre["scenes"] = {}
+        pre["stats"] = {"lookups": 0, "exact_direct": 0}
         s = self.sensors
         top = self.bodies.index("top") if "top" in self.bodies else -1
         fast = top >= 0 and bool(np.all(s["led_body"] == top)) and bool(np.all(s["rx_body"] != top))
@@ -466,7 +479,7 @@ class OpticsTables:
             t0 = time.perf_counter()
             loaded = OpticsTables.load(path, key=key, channels=tuple(layout.channels))
             if loaded is not None:
-                return replace(loaded, info=BuildInfo(time.perf_counter() - t0, 0, True, str(path)))
+                return replace(loaded, info=BuildInfo(time.perf_counter() - t0, 0, True, str(path)), layout=layout)
         tabs = OpticsTables._build_joint(mech_model, layout, actuation, res, key, engine)
         if path is not None:
             tabs.save(path)
@@ -517,7 +530,7 @@ class OpticsTables:
         n_eval = 3 * (len(g_v) + len(g_i))
         log.info("joint optics tables built in %.1f s (%d ray-cast evaluations)", dt, n_eval)
         return OpticsTables("joint", key, tuple(layout.channels), lo, hi, tuple(vis), tuple(ind), sensors, bodies,
-                            BuildInfo(dt, n_eval, False, None))
+                            BuildInfo(dt, n_eval, False, None), layout)
 
     def save(self, path: str | Path) -> None:
         """Write the tables as one npz (plain arrays, no pickles), atomically."""
@@ -584,9 +597,17 @@ class OpticsTables:
                             BuildInfo(0.0, 0, True, str(path)))
 
     # ---------------------------------------------------------------- lookup
-    def lookup_pose(self, coords: np.ndarray, top_pose: np.ndarray) -> np.ndarray:
+    def lookup_pose(self, coords: np.ndarray, top_pose: np.ndarray, twists: np.ndarray | None = None,
+                    mech_model: Any = None) -> np.ndarray:
         """(C,) float64 lux from bellows coordinates (3, 3) (units of COORD_NAMES; clamped to
-        the box) and the top frame's pose (4, 4) float64, robot frame, metres."""
+        the box) and the top frame's pose (4, 4) float64, robot frame, metres.
+
+        twists : (3, 6) bellows twists (``bellows_twists``) and mech_model : JointModel, or None.
+        With them, a bellows whose coordinates fall in a grid cell with partly occluded direct
+        rays gets its direct term ray-cast exactly (one-bellows scene) instead of interpolated;
+        without them the visibility is always interpolated.
+        """
+        self._logs["model"] = mech_model if mech_model is not None else self._logs.get("model")
         c = np.asarray(coords, dtype=np.float64)
         if c.shape != (3, 3):
             raise ConfigError(f"joint table coordinates must be (3, 3), got {c.shape}")
@@ -598,14 +619,41 @@ class OpticsTables:
             Tb = np.stack([T if b == "top" else np.eye(4) for b in self.bodies])
             u = unoccluded_direct(self.sensors, Tb)
         K = p["K"]
-        vis = np.maximum(_multilinear(p["vis"], c), 0.0)
-        ind = np.maximum(np.exp(_multilinear(p["ind"], c)) - _FLOOR_LUX, 0.0)
-        e = u[:, :K] * vis + ind
+        vis, cell = _multilinear(p["vis"], c)
+        lind, _ = _multilinear(p["ind"], c)
+        ind = np.maximum(np.exp(lind) - _FLOOR_LUX, 0.0)
+        e = u[:, :K] * np.maximum(vis, 0.0) + ind
+        p["stats"]["lookups"] += 1
+        if twists is not None:
+            for b in np.flatnonzero(p["mixed"][np.arange(3), cell]):
+                e[b] = self._exact_direct(int(b), twists[b])[:K] + ind[b]
         return e[self.sensors["rx_valid"][:, :K]]
 
     def lookup(self, mech_model: Any, state: Any) -> np.ndarray:
-        """(C,) float64 lux at the LDR faces (layout channel order) for a JointState."""
-        return self.lookup_pose(joint_coordinates(mech_model, state), _top_pose(state))
+        """(C,) float64 lux at the LDR faces (layout channel order) for a JointState.
+
+        mech_model : the JointModel the tables were built for. Interpolated, except in the rare
+        grid cells with partly occluded direct rays (see :meth:`lookup_pose`)."""
+        from softsense.sim.joint import bellows_twists
+
+        tw = bellows_twists(mech_model, state)
+        c = np.stack([tw[:, 5], tw[:, 0], tw[:, 1]], axis=1)
+        return self.lookup_pose(c, _top_pose(state), tw if self.layout is not None else None, mech_model)
+
+    def _exact_direct(self, b: int, twist: np.ndarray) -> np.ndarray:
+        """(K,) lux: bellows b's direct term ray-cast on its one-bellows scene."""
+        p = self._logs
+        if b not in p["scenes"]:
+            if p.get("model") is None or self.layout is None:
+                raise ConfigError("exact direct fallback needs the mechanical model and the layout")
+            p["scenes"][b] = BellowsScene(p["model"], self.layout, b, bounce=False)
+        p["stats"]["exact_direct"] += 1
+        return p["scenes"][b].irradiance(twist).direct
+
+    @property
+    def stats(self) -> dict[str, int]:
+        """Counters: ``lookups`` and ``exact_direct`` (bellows ray-cast in occlusion cells)."""
+        return dict(self._logs["stats"])
 
     def out_of_box(self, coords: np.ndarray) -> np.ndarray:
         """(3,) bool: which bellows' coordinates (3, 3) lie outside the table box (and get clamped)."""

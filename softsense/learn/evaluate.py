@@ -138,10 +138,10 @@ def shape_errors(target_type: str, y_pred: np.ndarray, y_true: np.ndarray, *,
             raise LayoutMismatchError(f"markers {mk.shape} do not match targets {y_true.shape} and uv {uv.shape}")
         cp, ct = _ctrl(y_pred, grid), _ctrl(y_true, grid)
         out["surface_mm"] = surface_error_mm(cp, uv, mk)
-        out["fit_mm"] = surface_error_mm(ct, uv, mk)
         # learning error alone: predicted vs fitted surface at the markers' (u, v)
         out["pred_vs_fit_mm"] = surface_error_mm(cp, uv, bezier_evaluate(ct, uv))
         out["pred_vs_fit_mm"][~np.isfinite(mk).all(axis=-1)] = np.nan
+        out["fit_mm"] = surface_error_mm(ct, uv, mk)
         return out
     raise ConfigError(f"unknown target type {target_type!r} (expected 'rigid' or 'bezier')")
 
@@ -173,6 +173,7 @@ class EvaluationResult(NamedTuple):
     marker_names : names of the M markers of ``markers``/``uv``
     target_names : D target names
     info : JSON-serialisable provenance (model, dataset, config, seed, version)
+    markers : (N, M, 3) float64, metres, robot frame, the captured markers (NaN = missing), or None
     """
 
     model_type: str
@@ -191,6 +192,7 @@ class EvaluationResult(NamedTuple):
     marker_names: tuple[str, ...]
     target_names: tuple[str, ...]
     info: dict[str, Any]
+    markers: np.ndarray | None = None
 
     @property
     def n_frames(self) -> int:
@@ -228,6 +230,7 @@ class EvaluationResult(NamedTuple):
                 "t": self.t,
                 "episode": [str(e) for e in self.episode],
                 "uv": self.uv,
+                "markers": self.markers,
             }
         return _jsonable(json.loads(to_json(d)))
 
@@ -249,7 +252,8 @@ class EvaluationResult(NamedTuple):
         return cls(d["model_type"], d["robot"], d["target_type"], tuple(d["grid"]), d["split"],
                    tuple(d["channels"]), errors, summary, y_pred, y_true,
                    _nan_array(a["t"]), np.array(a["episode"], dtype=str), uv,
-                   tuple(d["marker_names"]), tuple(d["target_names"]), dict(d.get("info") or {}))
+                   tuple(d["marker_names"]), tuple(d["target_names"]), dict(d.get("info") or {}),
+                   None if a.get("markers") is None else _nan_array(a["markers"]))
 
 
 def _jsonable(obj: Any) -> Any:
@@ -305,7 +309,8 @@ def evaluate_arrays(y_pred: np.ndarray, y_true: np.ndarray, *, target_type: str,
         t=np.zeros(N) if t is None else np.asarray(t, dtype=np.float64),
         episode=np.full(N, "", dtype=object).astype(str) if episode is None else np.asarray(episode).astype(str),
         uv=None if uv is None else np.asarray(uv, dtype=np.float64),
-        marker_names=tuple(marker_names), target_names=tuple(target_names), info=dict(info or {}))
+        marker_names=tuple(marker_names), target_names=tuple(target_names), info=dict(info or {}),
+        markers=None if markers is None else np.asarray(markers, dtype=np.float64))
 
 
 def _bottom_top(names: Sequence[str]) -> tuple[list[int], list[int]]:
@@ -389,6 +394,8 @@ def save_result(result: EvaluationResult, path: str | Path, *, arrays: bool = Tr
                      episode=np.asarray(result.episode).astype(str))
         if result.uv is not None:
             blobs["uv"] = np.asarray(result.uv, dtype=np.float64)
+        if result.markers is not None:
+            blobs["markers"] = np.asarray(result.markers, dtype=np.float64)
         with atomic_path(npz, suffix=".npz") as tmp:
             with open(tmp, "wb") as fh:
                 np.savez_compressed(fh, **blobs)
@@ -417,5 +424,6 @@ def load_result(path: str | Path) -> EvaluationResult:
         d = dict(d)
         d["arrays"] = {"errors": {k[len("errors__"):]: v for k, v in a.items() if k.startswith("errors__")},
                        "y_pred": a.get("y_pred"), "y_true": a.get("y_true"), "t": a.get("t"),
-                       "episode": a.get("episode", np.zeros(0, str)).tolist(), "uv": a.get("uv")}
+                       "episode": a.get("episode", np.zeros(0, str)).tolist(), "uv": a.get("uv"),
+                       "markers": a.get("markers")}
     return EvaluationResult.from_dict(d, source=str(path))

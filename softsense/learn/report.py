@@ -9,7 +9,7 @@ result JSON files written by ``softsense evaluate --out``) and writes into one f
 * ``comparison.png``: mean error per metric per model, both robots (the paper's bar chart);
 * ``hist_<robot>.png``: error histograms of the best model per robot;
 * ``timeseries_<robot>.png``: predicted vs captured shape over one test episode (joint:
-  yaw/pitch/roll and T components; membrane: heights of a few control points);
+  yaw/pitch/roll and T components; membrane: heights of four markers near the module centres);
 * ``membrane_error_map.png``: per-marker mean surface error on the marker grid.
 
 Figures are drawn with :class:`matplotlib.figure.Figure` directly (no pyplot state, no GUI
@@ -248,7 +248,8 @@ def fig_timeseries(result: Any, episode: str | None = None, n_points: int = 4):
     """Predicted vs captured shape over one episode (the first by default).
 
     joint: yaw, pitch, roll (deg, predicted R projected onto SO(3)) and Tx, Ty, Tz (mm);
-    membrane: the z coordinate (mm) of ``n_points`` interior control points.
+    membrane: the height z (mm) of ``n_points`` markers near the module centres: captured,
+    on the fitted surface and on the predicted surface at the marker's (u, v).
     """
     idx, ep = _episode_slice(result, episode)
     t = result.t[idx] - result.t[idx][0]
@@ -271,16 +272,24 @@ def fig_timeseries(result: Any, episode: str | None = None, n_points: int = 4):
             ax.set_xlabel("time (s)")
         axes[0, 0].legend(fontsize=8)
     else:
+        from softsense.shape.bezier import bezier_evaluate
+
+        uv = result.uv
         a, b = result.grid
-        inner = [(i, j) for i in range(1, a - 1) for j in range(1, b - 1)] or [(i, j) for i in range(a) for j in range(b)]
-        pick = [inner[k] for k in np.unique(np.linspace(0, len(inner) - 1, n_points).round().astype(int))]
+        # markers nearest to the four module centres (u, v) = (1/4 | 3/4, 1/4 | 3/4)
+        goals = np.array([[0.25, 0.25], [0.75, 0.25], [0.25, 0.75], [0.75, 0.75]])[:n_points]
+        pick = [int(np.argmin(((uv - g) ** 2).sum(1))) for g in goals]
+        zp = 1e3 * bezier_evaluate(yp.reshape(-1, a, b, 3), uv[pick])[..., 2]
+        zf = 1e3 * bezier_evaluate(yt.reshape(-1, a, b, 3), uv[pick])[..., 2]
         fig = _figure(10, 2.6 * ((len(pick) + 1) // 2))
         axes = np.atleast_1d(fig.subplots((len(pick) + 1) // 2, 2, sharex=True, squeeze=False)).ravel()
-        for ax, (i, j) in zip(axes, pick):
-            col = (i * b + j) * 3 + 2
-            ax.plot(t, 1e3 * yt[:, col], color="C3", lw=1.2, label="captured (fitted)")
-            ax.plot(t, 1e3 * yp[:, col], color="0.35", lw=0.9, label="predicted")
-            ax.set_title(f"control point c[{i},{j}] height z (mm)", fontsize=9)
+        for k, (ax, m) in enumerate(zip(axes, pick)):
+            if result.markers is not None:
+                ax.plot(t, 1e3 * result.markers[idx, m, 2], color="C3", lw=1.2, label="captured marker")
+            ax.plot(t, zf[:, k], color="C3", lw=0.8, ls=":", label="fitted surface")
+            ax.plot(t, zp[:, k], color="0.35", lw=0.9, label="predicted surface")
+            name = result.marker_names[m] if m < len(result.marker_names) else f"marker {m}"
+            ax.set_title(f"{name} height z (mm), (u, v) = ({uv[m, 0]:.2f}, {uv[m, 1]:.2f})", fontsize=9)
         for ax in axes[-2:]:
             ax.set_xlabel("time (s)")
         axes[0].legend(fontsize=8)

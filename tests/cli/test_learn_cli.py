@@ -87,6 +87,13 @@ def test_finetune_and_mismatch(files, tmp_path, capsys):
     assert mj["training"]["finetune"]["strategy"] == "adapter"
     assert mj["channels"] == json.loads((model / "model.json").read_text())["channels"]
     assert "test_before_finetune" in mj["metrics"]
+    # from a dataset built with the model's layout, heads only
+    ft2 = tmp_path / "ft2"
+    assert cli.main(["finetune", str(model), str(data), "--strategy", "heads", "--epochs", "2", "--min-steps", "0",
+                     "--out", str(ft2), "--no-progress"]) == 0
+    mj2 = json.loads((ft2 / "model.json").read_text())
+    assert mj2["training"]["finetune"]["strategy"] == "heads"
+    assert mj2["input_norm"] == json.loads((model / "model.json").read_text())["input_norm"]
     capsys.readouterr()
     bad = tmp_path / "bad"
     assert cli.main(["finetune", str(model), files["swapped"], "--out", str(bad), "--no-progress"]) == 2

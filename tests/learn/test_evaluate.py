@@ -109,6 +109,8 @@ def test_evaluate_model_and_json_roundtrip(joint_dataset, tmp_path):
     assert isinstance(back, EvaluationResult)
     np.testing.assert_allclose(back.errors["roll_deg"], r.errors["roll_deg"])
     np.testing.assert_allclose(back.y_pred, r.y_pred)
+    np.testing.assert_array_equal(back.markers, r.markers)
+    assert (tmp_path / "r.npz").is_file() and "arrays" not in d  # per-frame arrays in the sidecar
     assert list(back.episode) == list(r.episode)
 
 

@@ -1,0 +1,100 @@
+"""The synthetic-capture pipeline: sim + optics + LDR + virtual Vicon -> Capture -> files."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from softsense.capture import read_capture, write_capture
+from softsense.errors import ConfigError
+from softsense.synth import make_config, simulate_episode, static_response
+
+
+@pytest.fixture(scope="module")
+def joint_episode():
+    return simulate_episode("joint", duration_s=2.0, seed=5)
+
+
+def test_joint_episode_is_a_vicon_like_capture(joint_episode, tmp_path):
+    cap = joint_episode.capture
+    assert cap.markers.positions.shape == (200, 6, 3)
+    assert cap.markers.rate == 100.0 and cap.analogs.rate == 1000.0
+    assert cap.analogs.n_samples == 10 * cap.markers.n_frames
+    assert cap.sensors.channels == tuple(f"LDR{i:02d}" for i in range(1, 13))
+    counts = cap.sensors.samples
+    assert counts.min() >= 0 and counts.max() <= 1023 and np.all(counts == np.round(counts))
+    assert cap.actuation.units == ("Pa",) * 3 and cap.loads.channels == ("payload", "Fx", "Fy", "Fz")
+    md = cap.metadata
+    assert md["robot"] == "joint" and md["seed"] == 5 and md["sequence"] == "train"
+    assert md["provenance"]["softsense_version"] and md["provenance"]["config"]["robot"]["robot"]["kind"] == "joint"
+    # markers are in the lab frame: undo the recorded placement and compare with the truth
+    T = np.asarray(md["robot_to_lab"])
+    lab = cap.markers.positions
+    robot = (lab - T[:3, 3]) @ T[:3, :3]
+    ok = ~np.isnan(robot).any(axis=2)
+    err = np.linalg.norm(robot - joint_episode.markers_robot, axis=2)[ok]
+    assert 0.05e-3 < np.sqrt(np.mean(err ** 2)) < 0.6e-3  # the configured ~0.2 mm per-axis noise
+    # through the files a Vicon user would get, and back
+    paths = write_capture(cap, tmp_path / "ep.csv")
+    back = read_capture(paths[0])
+    np.testing.assert_allclose(back.sensors.samples, counts)
+    np.testing.assert_allclose(back.markers.positions, lab, atol=1e-6, equal_nan=True)
+    assert back.metadata["seed"] == 5
+
+
+def test_same_seed_same_capture_other_seed_other_capture(joint_episode):
+    again = simulate_episode("joint", duration_s=2.0, seed=5)
+    np.testing.assert_array_equal(again.capture.sensors.samples, joint_episode.capture.sensors.samples)
+    np.testing.assert_array_equal(again.capture.markers.positions, joint_episode.capture.markers.positions)
+    other = simulate_episode("joint", duration_s=2.0, seed=6)
+    assert not np.array_equal(other.capture.sensors.samples, joint_episode.capture.sensors.samples)
+
+
+def test_bad_config_is_refused_before_work():
+    with pytest.raises(ConfigError, match="unknown key"):
+        make_config("joint", {"robot": {"mechanics": {"no_such_key": 1.0}}})
+    with pytest.raises(ConfigError):
+        make_config("joint", {"robot": {"actuation": {"pressure_max_kPa": 1e4}}})
+    with pytest.raises(ConfigError):
+        simulate_episode("joint", duration_s=1.0, sequence="holdout")
+
+
+@pytest.mark.slow
+def test_membrane_adaptive_mechanics_rate_matches_solving_every_frame():
+    """The membrane is solved at >= 20 Hz plus wherever a pressure moved by > 0.5 kPa; the
+    interpolated markers and sensor counts must match solving all 100 frames per second."""
+    fast = simulate_episode("membrane", duration_s=3.0, seed=2)
+    full = simulate_episode("membrane", duration_s=3.0, seed=2, overrides={"episode": {"mechanics_rate_hz": 100.0}})
+    assert fast.capture.metadata["mechanics_rate_hz"] == 20.0
+    d = np.linalg.norm(fast.markers_robot - full.markers_robot, axis=2)
+    assert d.max() < 0.3e-3, d.max()
+    assert np.percentile(d, 95) < 0.02e-3
+    dc = np.abs(fast.capture.sensors.samples - full.capture.sensors.samples)
+    assert dc.max() <= 3
+
+
+@pytest.mark.parametrize("robot, n, per_chamber, pmax", [("joint", 3, 4, 40e3), ("membrane", 4, 3, 25e3)])
+def test_every_ldr_responds_to_its_own_chamber(robot, n, per_chamber, pmax):
+    """Sensitivity above the ADC noise (~0.7 LSB) for every LDR to its own chamber, and
+    different signal patterns for different chambers."""
+    P = [np.zeros(n)]
+    for k in range(n):
+        p = np.zeros(n)
+        p[k] = pmax
+        P += [p, np.zeros(n)]
+    r = static_response(robot, np.array(P))
+    assert r.converged.all()
+    base = r.counts[0]
+    np.testing.assert_allclose(r.counts[2::2], np.repeat(base[None], n, 0), atol=2)  # back at rest
+    resp = np.array([r.counts[1 + 2 * k] - base for k in range(n)])  # (chamber, channel)
+    for k in range(n):
+        own = slice(per_chamber * k, per_chamber * (k + 1))
+        assert np.all(np.abs(resp[k, own]) > 10 * 0.7), (k, resp[k])
+    for a in range(n):
+        for b in range(a + 1, n):
+            assert np.max(np.abs(resp[a] - resp[b])) > 20
+    if robot == "membrane":  # modules are separate cavities: own LDRs respond most
+        for k in range(n):
+            own = np.abs(resp[k, per_chamber * k:per_chamber * (k + 1)]).mean()
+            others = np.delete(np.abs(resp[k]), np.s_[per_chamber * k:per_chamber * (k + 1)]).mean()
+            assert own > 3 * others
