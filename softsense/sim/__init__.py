@@ -1,2 +1,49 @@
-"""placeholder"""
-__all__: list[str] = []
+"""Soft-body mechanics, actuation and virtual motion capture.
+
+* ``joint``/``bellows``: the continuum joint as a reduced model (three bellows as elastic
+  elements between two rigid frames, a one-sided cable, payload, pushes; Newton on the top
+  frame's 6 DOF) and the deformed inner surface of each bellows for the optics.
+* ``shell``/``shell_mesh``/``membrane``: thin-shell finite elements (Yeoh membrane energy,
+  hinge bending, cavity pressure or volume control, sparse Newton) and the 2 x 2 membrane robot.
+* ``actuation``: pressure sequences (train and test families) through a valve lag; payloads.
+* ``mocap``: the virtual Vicon (placement in the lab, noise, gaps).
+
+MuJoCo-MJX style: frozen static models, separate states, ``step(model, state, inputs)``.
+"""
+
+from softsense.sim.actuation import Actuation, ActuationConfig, actuation_sequence, load_actuation_config
+from softsense.sim.bellows import (BellowsLaws, BellowsSamples, bellows_end_frames, fit_bellows_laws,
+                                   joint_chamber_meshes, laws_to_config)
+from softsense.sim.joint import (JointInputs, JointModel, JointRun, JointState, bellows_lengths, bellows_twists,
+                                 joint_marker_positions, joint_rest_state, load_joint, run_joint_sequence,
+                                 solve_equilibrium)
+from softsense.sim.joint import step as joint_step
+from softsense.sim.membrane import (MembraneInputs, MembraneModel, MembraneState, load_membrane,
+                                    membrane_chamber_meshes, membrane_frame_markers, membrane_marker_positions,
+                                    membrane_rest_state, membrane_sheet, membrane_volumes)
+from softsense.sim.membrane import step as membrane_step
+from softsense.sim.mocap import MocapConfig, MocapResult, load_mocap_config, virtual_mocap
+from softsense.sim.shell import (ShellInputs, ShellModel, ShellState, ShellStepResult, SolverCache, SolverOptions,
+                                 Yeoh, cavity_volumes, make_shell_model, shell_energy, shell_rest_state, shell_step,
+                                 solve_static)
+from softsense.sim.shell_mesh import ChamberMesh, TriMesh, is_closed_oriented, mesh_volume
+
+__all__ = [
+    # actuation
+    "Actuation", "ActuationConfig", "actuation_sequence", "load_actuation_config",
+    # joint
+    "JointInputs", "JointModel", "JointRun", "JointState", "joint_step", "joint_rest_state", "load_joint",
+    "run_joint_sequence", "solve_equilibrium", "joint_marker_positions", "bellows_lengths", "bellows_twists",
+    "BellowsLaws", "BellowsSamples", "fit_bellows_laws", "laws_to_config", "bellows_end_frames",
+    "joint_chamber_meshes",
+    # membrane
+    "MembraneInputs", "MembraneModel", "MembraneState", "membrane_step", "load_membrane", "membrane_rest_state",
+    "membrane_marker_positions", "membrane_frame_markers", "membrane_chamber_meshes", "membrane_volumes",
+    "membrane_sheet",
+    # shell core
+    "Yeoh", "ShellModel", "ShellState", "ShellInputs", "ShellStepResult", "SolverOptions", "SolverCache",
+    "make_shell_model", "shell_rest_state", "shell_step", "solve_static", "shell_energy", "cavity_volumes",
+    "ChamberMesh", "TriMesh", "mesh_volume", "is_closed_oriented",
+    # mocap
+    "MocapConfig", "MocapResult", "load_mocap_config", "virtual_mocap",
+]

@@ -40,6 +40,7 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from softsense.errors import ConfigError, FitError
+from softsense.sim.shell_mesh import ChamberMesh
 
 if TYPE_CHECKING:  # pragma: no cover
     from softsense.sim.joint import JointModel, JointState
@@ -396,17 +397,6 @@ def laws_to_config(laws: BellowsLaws) -> dict[str, float]:
 # Meshes
 # ----------------------------------------------------------------------------------------------
 
-class ChamberMesh(NamedTuple):
-    """Closed, outward-oriented triangle mesh of one chamber's inner surface.
-
-    vertices : (V, 3) float64, metres, robot frame
-    faces : (F, 3) int64, vertex indices, counter-clockwise seen from outside (outward normals)
-    part : (F,) int64: 0 = bellows wall (rubber), 1 = bottom cap (frame, PLA), 2 = top cap (frame, PLA)
-    """
-
-    vertices: np.ndarray
-    faces: np.ndarray
-    part: np.ndarray
 
 
 def bellows_profile(u: np.ndarray, inner_radius: float, outer_radius: float, convolutions: int) -> np.ndarray:

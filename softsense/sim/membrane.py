@@ -42,7 +42,7 @@ from softsense.sim.shell import (
     shell_rest_state,
     shell_step,
 )
-from softsense.sim.shell_mesh import grid_mesh, point_location
+from softsense.sim.shell_mesh import ChamberMesh, grid_mesh, point_location
 
 __all__ = [
     "MembraneModel",
@@ -84,20 +84,6 @@ class MembraneInputs(NamedTuple):
     volumes: np.ndarray | None = None
 
 
-class ChamberMesh(NamedTuple):
-    """One module's closed cavity surface, consistently outward oriented.
-
-    vertices : (V, 3) float64, metres, robot frame
-    faces : (F, 3) int64, counter-clockwise seen from outside the cavity
-    part : (F,) int64: 0 = deformable sheet (silicone), 1 = rigid floor and walls (PLA)
-
-    Where the sheet slides over a wall top, a horizontal strip of part-0 faces in z = 0 joins
-    the sheet to the wall; at rest (and on clamped edges) these faces have zero area.
-    """
-
-    vertices: np.ndarray
-    faces: np.ndarray
-    part: np.ndarray
 
 
 @dataclass(frozen=True, eq=False)

@@ -18,6 +18,7 @@ from typing import NamedTuple
 import numpy as np
 
 __all__ = [
+    "ChamberMesh",
     "TriMesh",
     "mesh_volume",
     "mesh_volume_grad",
@@ -37,6 +38,22 @@ __all__ = [
     "skew",
 ]
 
+
+
+class ChamberMesh(NamedTuple):
+    """Closed, consistently outward-oriented triangle mesh of one chamber's cavity surface
+    (what the optics casts rays inside).
+
+    vertices : (V, 3) float64, metres, robot frame
+    faces : (F, 3) int64, vertex indices, counter-clockwise seen from outside (outward normals)
+    part : (F,) int64 surface kind: 0 = deformable wall (bellows rubber, silicone sheet; may
+        include zero-area faces along wall tops), >= 1 = rigid parts (PLA floor, walls, end caps;
+        the joint uses 1 = bottom cap, 2 = top cap)
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    part: np.ndarray
 
 class TriMesh(NamedTuple):
     """A triangle mesh.
