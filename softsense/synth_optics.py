@@ -547,8 +547,8 @@ class OpticsTables:
                 arrs[f"{name}_axis{d}"] = a
         for k in _SENSOR_FIELDS:
             arrs[f"sensor_{k}"] = np.asarray(self.sensors[k])
-        with atomic_path(path, suffix=".npz") as tmp:
-            np.savez(tmp, **arrs)
+        with atomic_path(path) as tmp, open(tmp, "wb") as fh:  # a file object: savez adds no suffix
+            np.savez(fh, **arrs)
 
     @staticmethod
     def load(path: str | Path, *, key: str | None = None, channels: tuple[str, ...] | None = None) -> "OpticsTables | None":

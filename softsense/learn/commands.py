@@ -289,6 +289,8 @@ def configure_study(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--strategies", nargs="+", default=["adapter", "heads", "full"],
                    choices=("full", "heads", "adapter"))
     p.add_argument("--finetune-epochs", type=int, default=30)
+    p.add_argument("--min-steps", type=int, default=300,
+                   help="optimiser steps at least, for models trained on small fractions (default 300)")
     _study_common(p)
 
 
@@ -323,7 +325,8 @@ def run_study(args: argparse.Namespace) -> int:
                 raise ConfigError("give --sim-data and --real-data (or --simulate)")
             st = studies.study_transfer(sim, real, fractions=args.fractions,
                                         model_type=args.model, strategies=args.strategies,
-                                        finetune_epochs=args.finetune_epochs, progress=cb, **common)
+                                        finetune_epochs=args.finetune_epochs, min_steps=args.min_steps,
+                                        progress=cb, **common)
         else:  # pragma: no cover - argparse restricts the choices
             raise ConfigError(f"unknown study {args.study!r}")
     md = studies.write_study(st, args.out)

@@ -11,6 +11,7 @@ errors (board unplugged, pty closed) it closes it and reopens it with exponentia
 from __future__ import annotations
 
 import logging
+import os
 import select
 import threading
 import time
@@ -214,8 +215,7 @@ class SerialReader:
                 r, _, _ = select.select([fd], [], [], 0.1)
                 if not r:
                     continue
-                waiting = ser.in_waiting
-                data = ser.read(waiting or 1)
+                data = os.read(fd, 65536)
                 if not data:
                     raise OSError("port readable but returned no data (device disconnected)")
             else:  # pragma: no cover - non-POSIX ports

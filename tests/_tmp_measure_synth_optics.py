@@ -1,0 +1,188 @@
+"""softsense.synth_optics: the joint's tabulated optics against the direct ray-cast path.
+
+The tables are built on a coarse test grid (a few seconds); the default grid is finer (its
+figures are in bench/synth_optics.py). Error bounds were set after measuring, with margin:
+see the comments at each assertion.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pytest.importorskip("open3d")
+
+from softsense.errors import ConfigError  # noqa: E402
+from softsense.optics import (build_fast_optics, fast_frame_irradiance, ldr_model_from_layout,  # noqa: E402
+                              load_layout, randomize_layout)
+from softsense.optics.ldr import divider_voltage, ldr_steady_conductance  # noqa: E402
+from softsense.synth_optics import (BellowsScene, OpticsTables, TableResolution, joint_coordinates,  # noqa: E402
+                                    table_key, unoccluded_direct)
+
+TEST_RES = TableResolution(n_length=3, n_bend=7, n_length_coarse=2, n_bend_coarse=3)
+TINY_RES = TableResolution(n_length=2, n_bend=2, n_length_coarse=2, n_bend_coarse=2)
+
+
+def _top(st):
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = st.R, st.p
+    return T
+
+
+@pytest.fixture(scope="module")
+def joint():
+    from softsense.sim import joint as J
+    from softsense.sim.actuation import actuation_sequence, load_actuation_config
+    from softsense.sim.bellows import joint_chamber_meshes
+
+    model = J.load_joint("joint")
+    layout = randomize_layout(load_layout("joint"), np.random.default_rng(11))
+    rest = J.joint_rest_state(model)
+    full = build_fast_optics(layout, joint_chamber_meshes(model, rest), {"top": _top(rest)})
+    act = load_actuation_config("joint")
+    states = {}
+    for k, seq in enumerate(("train", "test")):
+        a = actuation_sequence(act, 3, 12.0, 100.0, 21 + k, sequence=seq)
+        st, keep = rest, []
+        for i in range(len(a.times)):
+            res = J.step(model, st, J.JointInputs(a.pressures[i], float(a.payload_kg[i]), a.force[i], a.force_point))
+            st = res.state if res.converged else st
+            if i % 40 == 20:
+                keep.append(st)
+        states[seq] = keep
+    direct = {seq: np.array([fast_frame_irradiance(full, joint_chamber_meshes(model, s), {"top": _top(s)}).total
+                             for s in sts]) for seq, sts in states.items()}
+    return dict(model=model, layout=layout, full=full, states=states, direct=direct, act=act,
+                meshes=joint_chamber_meshes)
+
+
+@pytest.fixture(scope="module")
+def tables(joint, tmp_path_factory):
+    return OpticsTables.build("joint", joint["model"], joint["layout"], resolution=TEST_RES,
+                              cache_dir=tmp_path_factory.mktemp("optics-cache"))
+
+
+def test_bellows_scene_equals_whole_robot(joint):
+    """A one-bellows scene at the bellows' twist reproduces the whole-robot fast path."""
+    from softsense.sim.joint import bellows_twists
+
+    m = joint["model"]
+    st = joint["states"]["test"][3]
+    e_full = fast_frame_irradiance(joint["full"], joint["meshes"](m, st), {"top": _top(st)})
+    tw = bellows_twists(m, st)
+    for b in range(3):
+        r = BellowsScene(m, joint["layout"], b).irradiance(tw[b])
+        np.testing.assert_allclose(r.total, e_full.total[4 * b:4 * b + 4], rtol=1e-9)
+        np.testing.assert_allclose(r.direct, e_full.direct[4 * b:4 * b + 4], rtol=1e-9)
+
+
+def test_unoccluded_direct_bounds_the_direct_term(joint, tables):
+    """U >= direct, equal when no ray is blocked (all real states here); the lookup's fast
+    specialisation equals the generic formula."""
+    m = joint["model"]
+    for st in joint["states"]["train"][:5]:
+        e = fast_frame_irradiance(joint["full"], joint["meshes"](m, st), {"top": _top(st)})
+        Tb = np.stack([_top(st) if b == "top" else np.eye(4) for b in joint["full"].bodies])
+        u = unoccluded_direct({k: getattr(joint["full"], k) for k in tables.sensors}, Tb).reshape(-1)
+        assert np.all(u >= e.direct * (1 - 1e-12))
+        np.testing.assert_allclose(u, e.direct, rtol=1e-9)
+        np.testing.assert_allclose(tables._unoccluded_fast(_top(st)).reshape(-1), u, rtol=1e-12)
+
+
+def test_lookup_exact_at_nodes_and_equal_to_irradiance_table(joint, tables):
+    """At a grid node (zero shear and torsion) the table reproduces the one-bellows scene
+    exactly; between nodes the fast interpolation equals IrradianceTable.lookup."""
+    from softsense.synth_optics import _twist
+
+    m, lay = joint["model"], joint["layout"]
+    ax_v, ax_i = tables.visibility[0].axes, tables.indirect[0].axes
+    # (s_min, 0, +bend_max) is a node of both grids (fine 3 x 7 x 7, coarse 2 x 3 x 3)
+    c = np.array([ax_v[0][0], ax_v[1][3], ax_v[2][6]])
+    assert np.isclose(c[1], ax_i[1][1], atol=1e-15) and c[0] == ax_i[0][0] and c[2] == ax_i[2][2]
+    for b in range(3):
+        sc = BellowsScene(m, lay, b)
+        meshes, poses = sc.frame(_twist(c))
+        e = tables.lookup_pose(np.tile(c, (3, 1)), poses["top"])[4 * b:4 * b + 4]
+        np.testing.assert_allclose(e, sc.irradiance(_twist(c)).total, rtol=1e-9)
+    rng = np.random.default_rng(0)
+    lo, hi = tables.lo, tables.hi
+    for _ in range(5):
+        c = rng.uniform(lo, hi, (3, 3))
+        T = _top(joint["states"]["train"][2])
+        e = tables.lookup_pose(c, T)
+        u = tables._unoccluded_fast(T)
+        ref = np.stack([u[b] * tables.visibility[b].lookup(c[b]) + tables.indirect[b].lookup(c[b]) for b in range(3)])
+        np.testing.assert_allclose(e, ref.reshape(-1), rtol=1e-10)
+
+
+def _counts(layout, lux):
+    """Noise-free, unquantised steady ADC counts of illuminance lux (..., 12)."""
+    ldr = ldr_model_from_layout(layout)
+    v = divider_voltage(ldr, 1.0 / ldr_steady_conductance(ldr, lux))
+    return ldr.gain * 2 ** int(ldr.adc_bits) * v / ldr.vref_v + ldr.offset_lsb
+
+
+@pytest.mark.parametrize("seq", ["train", "test"])
+def test_table_error_against_direct_path(joint, tables, seq):
+    """Real simulated states (the two actuation families), table vs whole-robot fast path."""
+    m = joint["model"]
+    sts = joint["states"][seq]
+    assert len(sts) >= 25
+    look = np.array([tables.lookup(m, s) for s in sts])
+    ref = joint["direct"][seq]
+    assert not any(tables.out_of_box(joint_coordinates(m, s)).any() for s in sts)
+    rel = np.abs(look / ref - 1)
+    # measured on this coarse test grid: max ~0.3 %, mean ~0.03 % (the default grid: ~0.2 %)
+    print("MEASURE", seq, rel.max(), rel.mean(), np.abs(_counts(joint["layout"], look) - _counts(joint["layout"], ref)).max(), tables.stats, tables.info)
+    assert rel.max() <= 0.01, rel.max()
+    assert rel.mean() <= 0.002, rel.mean()
+    dc = np.abs(_counts(joint["layout"], look) - _counts(joint["layout"], ref))
+    # measured: max ~0.3 LSB (the ADC noise is 0.5-1 LSB)
+    assert dc.max() <= 1.0, dc.max()
+
+
+def test_cache_round_trip_and_keys(joint, tmp_path, caplog):
+    m, lay = joint["model"], joint["layout"]
+    t1 = OpticsTables.build("joint", m, lay, resolution=TINY_RES, cache_dir=tmp_path)
+    assert not t1.info.from_cache and t1.info.n_evaluations > 0
+    files = list(tmp_path.glob("joint-*.npz"))
+    assert len(files) == 1 and t1.key in files[0].name
+    t2 = OpticsTables.build("joint", m, lay, resolution=TINY_RES, cache_dir=tmp_path)
+    assert t2.info.from_cache and t2.key == t1.key
+    for st in joint["states"]["test"][:4]:
+        np.testing.assert_array_equal(t2.lookup(m, st), t1.lookup(m, st))
+    # anything the light depends on changes the key
+    other = randomize_layout(load_layout("joint"), np.random.default_rng(12))
+    act = joint["act"]
+    assert table_key("joint", m, other, act, TINY_RES) != t1.key
+    assert table_key("joint", m, lay.with_param("led.half_angle_deg", 16.0), act, TINY_RES) != t1.key
+    assert table_key("joint", m, lay, act, TEST_RES) != t1.key
+    assert table_key("joint", m, lay, act, TINY_RES) == t1.key
+    # a corrupt file is rebuilt, never trusted
+    files[0].write_bytes(b"not an npz at all")
+    t3 = OpticsTables.build("joint", m, lay, resolution=TINY_RES, cache_dir=tmp_path)
+    assert not t3.info.from_cache
+    assert "unusable" in caplog.text
+    np.testing.assert_array_equal(t3.lookup(m, joint["states"]["test"][0]), t1.lookup(m, joint["states"]["test"][0]))
+    # a readable file with tampered contents (NaN) is rebuilt too
+    z = dict(np.load(files[0], allow_pickle=False))
+    z["indirect"] = z["indirect"] * np.nan
+    np.savez(files[0], **z)
+    assert not OpticsTables.build("joint", m, lay, resolution=TINY_RES, cache_dir=tmp_path).info.from_cache
+
+
+def test_env_cache_dir(joint, tmp_path, monkeypatch):
+    monkeypatch.setenv("SOFTSENSE_CACHE", str(tmp_path))
+    t = OpticsTables.build("joint", joint["model"], joint["layout"], resolution=TINY_RES)
+    assert t.info.path is not None and str(tmp_path / "optics") in t.info.path
+
+
+def test_bad_inputs(joint):
+    with pytest.raises(ConfigError):
+        OpticsTables.build("membrane", None, load_layout("membrane"))
+    with pytest.raises(ConfigError):
+        OpticsTables.build("robot-arm", joint["model"], joint["layout"])
+    with pytest.raises(ConfigError):
+        TableResolution(n_bend=1)
+    with pytest.raises(ConfigError):
+        OpticsTables.build("joint", joint["model"], load_layout("membrane"), cache=False)
