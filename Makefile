@@ -11,16 +11,28 @@ STAMP := $(VENV)/.installed
 
 all: test
 
-# System libraries that pip cannot provide (open3d needs libusb-1.0).
+# System packages that pip cannot provide: libusb-1.0-0 (open3d needs it; required) and, for
+# the live view's browser test only, Debian's chromium (tests skip without it).
+APT_PKGS_NEEDED :=
+ifeq ($(shell /sbin/ldconfig -p 2>/dev/null | grep -c 'libusb-1.0.so.0'),0)
+APT_PKGS_NEEDED += libusb-1.0-0
+endif
+ifeq ($(wildcard /usr/bin/chromium),)
+APT_PKGS_OPTIONAL := chromium
+endif
+
 sysdeps:
-	@if ! /sbin/ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then \
+	@if [ -n "$(strip $(APT_PKGS_NEEDED) $(APT_PKGS_OPTIONAL))" ]; then \
 	  if [ "$$(id -u)" = "0" ] && command -v apt-get >/dev/null; then \
-	    echo "installing libusb-1.0-0 (needed by open3d) with apt-get"; \
-	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libusb-1.0-0 >/dev/null; \
-	  else \
+	    echo "installing system packages with apt-get: $(strip $(APT_PKGS_NEEDED) $(APT_PKGS_OPTIONAL))"; \
+	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends \
+	      $(APT_PKGS_NEEDED) $(APT_PKGS_OPTIONAL) >/dev/null; \
+	  elif [ -n "$(strip $(APT_PKGS_NEEDED))" ]; then \
 	    echo "error: the system library libusb-1.0-0 (needed by open3d) is missing."; \
 	    echo "       install it as root, e.g. 'sudo apt-get install libusb-1.0-0', then run make again."; \
 	    exit 1; \
+	  else \
+	    echo "note: chromium is not installed (not root): the live view's browser test will be skipped."; \
 	  fi; \
 	fi
 

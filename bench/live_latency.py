@@ -44,7 +44,7 @@ from softsense.runtime.predictor import ShapeEvaluator  # noqa: E402
 from softsense.runtime.protocol import FrameDecoder, encode_frame  # noqa: E402
 
 MODELS = {"lstm": ("lstm", "rigid"), "fnn": ("fnn", "bezier")}
-_SEQ = struct.Struct("<q")
+_HDR = struct.Struct("<qqdd")  # seq, device_time_us, host_time_s (read), publish_time_s at offset 8
 
 
 def _percentiles(x_s: np.ndarray) -> dict:
@@ -70,10 +70,16 @@ def run_one(name: str, duration: float, tmp: Path, realtime: bool, warmup_s: flo
     n_max = int((duration + warmup_s + 30) * 1000)
     write_t = np.full(n_max, np.nan)
     recv_t = np.full(n_max, np.nan)
+    # wall-clock legs (time.time(), the clock of the message's host_time_s / publish_time_s)
+    write_w = np.full(n_max, np.nan)
+    read_w = np.full(n_max, np.nan)
+    pub_w = np.full(n_max, np.nan)
+    recv_w = np.full(n_max, np.nan)
 
     def on_write(seq0: int, n: int, t: float) -> None:
         if seq0 + n <= n_max:
             write_t[seq0:seq0 + n] = t
+            write_w[seq0:seq0 + n] = time.time()
 
     link = tmp / f"tty_{name}"
     dev = VirtualDevice(SyntheticSource(12, seed=3), link=link, on_write=on_write)
@@ -92,9 +98,13 @@ def run_one(name: str, duration: float, tmp: Path, realtime: bool, warmup_s: flo
             except socket.timeout:
                 continue
             t = time.monotonic()
-            seq = _SEQ.unpack_from(data, 8)[0]
+            tw = time.time()
+            seq, _, host_t, pub_t = _HDR.unpack_from(data, 8)
             if 0 <= seq < n_max:
                 recv_t[seq] = t
+                recv_w[seq] = tw
+                read_w[seq] = host_t
+                pub_w[seq] = pub_t
 
     def device() -> None:
         if realtime:
@@ -145,6 +155,9 @@ def run_one(name: str, duration: float, tmp: Path, realtime: bool, warmup_s: flo
         "predictions_received": int(got.sum()),
         "missing_predictions": int(sent - got.sum()),
         "latency": _percentiles(lat),
+        "legs_wall_clock": {"write_to_read": _percentiles((read_w[sl] - write_w[sl])[got]),
+                            "read_to_publish": _percentiles((pub_w[sl] - read_w[sl])[got]),
+                            "publish_to_receive": _percentiles((recv_w[sl] - pub_w[sl])[got])},
         "live_summary": summary[-1] if summary else None,
         "live_stderr_tail": err.strip().splitlines()[-3:] if err.strip() else [],
     }

@@ -20,17 +20,22 @@ with one visibility ray V per (LED, face point). Split accordingly:
   (the same formula and the same precomputed sensor arrays as ``fast_frame_irradiance``; a
   few hundred pairs, no rays). It carries all six twist components, shear and torsion
   included (shear alone changes the light by up to 8.5 % without pushes, 24 % with).
-* ``visibility = direct / U`` (per LDR, dimensionless) and ``indirect`` (first bounce, lux,
-  about 1 % of the signal) are tabulated per bellows over the reduced coordinates
-  ``(s m, omega_x rad, omega_y rad)`` (centre-line length and the two bending components in
-  the bellows' bottom frame, axes parallel to the robot's) with
-  :class:`~softsense.optics.table.IrradianceTable` (log-space multilinear). Torsion and shear
-  are dropped from the tables: torsion is 0 without pushes (<= 15 mrad with 3 N pushes) and
-  both only move the tabulated ~1 % share slightly. Over real actuation states the direct
-  rays are never occluded (visibility 1; it drops only near the corners of the coordinate
-  box), so the table error is the indirect interpolation error (measured and tested).
+* ``visibility = direct / U`` (per LDR, dimensionless; fine grid, direct-only ray casts,
+  linear interpolation) and ``indirect`` (first bounce, lux, about 1 % of the signal; coarse
+  grid, full model, log-space interpolation) are tabulated per bellows over the reduced
+  coordinates ``(s m, omega_x rad, omega_y rad)`` (centre-line length and the two bending
+  components in the bellows' bottom frame, axes parallel to the robot's) as
+  :class:`~softsense.optics.table.IrradianceTable`. Torsion and shear are left out of the
+  tables: torsion is 0 without pushes (<= 15 mrad with 3 N pushes, <= 0.4 % of the light) and
+  both only move the tabulated indirect share slightly.
+* Visibility is a step function of the shape. Over the actuation sequences no direct ray is
+  ever blocked (visibility 1); rays start to be blocked only near the corners of the actuation
+  box (one bellows at p_max, the others vented). A lookup whose grid cell has a partly
+  occluded corner node ray-casts that bellows' direct term exactly on its one-bellows scene
+  (about 1-4 ms, in ~0-3 % of bellows lookups) instead of interpolating the step (which is up to
+  7 % off there).
 
-``E = U(pose) * visibility(s, w) + indirect(s, w)``, exact at grid nodes.
+``E = U(pose) * visibility(s, w) + indirect(s, w)``, exact at grid nodes of both tables.
 
 Every node is evaluated with the same fast optics (``build_fast_optics`` /
 ``fast_frame_irradiance``, the layout's settings) on a one-bellows scene: that bellows' rest
@@ -97,10 +102,10 @@ class TableResolution:
     the sampled coordinate range.
     """
 
-    n_length: int = 5
-    n_bend: int = 11
+    n_length: int = 3
+    n_bend: int = 7
     n_length_coarse: int = 3
-    n_bend_coarse: int = 5
+    n_bend_coarse: int = 3
     margin: float = 0.05
 
     def __post_init__(self) -> None:

@@ -200,12 +200,13 @@ def run_live(args: argparse.Namespace) -> int:
             if reader.channels is None:
                 log.warning("the CSV stream did not announce its channel names; checking the count only")
         check_layout(spec, reader.n_channels, reader.channels)
-        reader.listeners.append(predictor)  # first: recording does not delay the prediction
         if args.record:
             recorder = _Recorder(args.record, spec.channels, spec.sensor_rate,
                                  {"robot": spec.robot, "port": args.port, "model": str(args.model),
                                   "format": args.format})
-            reader.listeners.append(recorder)
+        # one atomic assignment, so every predicted sample is also recorded; the predictor runs
+        # first, so recording does not delay the prediction
+        reader.listeners[:] = [predictor] + ([recorder] if recorder is not None else [])
         if args.view:
             from softsense.runtime.liveview import LiveView, build_snapshot
 

@@ -11,7 +11,6 @@ errors (board unplugged, pty closed) it closes it and reopens it with exponentia
 from __future__ import annotations
 
 import logging
-import os
 import select
 import threading
 import time
@@ -215,7 +214,8 @@ class SerialReader:
                 r, _, _ = select.select([fd], [], [], 0.1)
                 if not r:
                     continue
-                data = os.read(fd, 65536)
+                waiting = ser.in_waiting
+                data = ser.read(waiting or 1)
                 if not data:
                     raise OSError("port readable but returned no data (device disconnected)")
             else:  # pragma: no cover - non-POSIX ports
