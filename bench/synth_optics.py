@@ -115,7 +115,8 @@ def joint_case(args):
     out["error_vs_direct"] = errors
     out["frames_out_of_box"] = n_out
     out["exact_direct_fallback_rate_sequences"] = round(st_before["exact_direct"] / max(3 * st_before["lookups"], 1), 4)
-    out["lookup_ms_per_frame"] = {"best": round(min(t_look) * 1e3, 3), "median": round(float(np.median(t_look)) * 1e3, 3),
+    out["lookup_ms_per_frame"] = {"best": round(min(t_look) * 1e3, 3),
+                                  "median": round(float(np.median(t_look)) * 1e3, 3),
                                   "mean": round(float(np.mean(t_look)) * 1e3, 3)}
     out["direct_ms_per_frame"] = {"best": round(min(t_dir) * 1e3, 2), "median": round(float(np.median(t_dir)) * 1e3, 2)}
     return out

@@ -28,12 +28,13 @@ with one visibility ray V per (LED, face point). Split accordingly:
   :class:`~softsense.optics.table.IrradianceTable`. Torsion and shear are left out of the
   tables: torsion is 0 without pushes (<= 15 mrad with 3 N pushes, <= 0.4 % of the light) and
   both only move the tabulated indirect share slightly.
-* Visibility is a step function of the shape. Over the actuation sequences no direct ray is
-  ever blocked (visibility 1); rays start to be blocked only near the corners of the actuation
-  box (one bellows at p_max, the others vented). A lookup whose grid cell has a partly
-  occluded corner node ray-casts that bellows' direct term exactly on its one-bellows scene
-  (about 1-4 ms, in ~0-3 % of bellows lookups) instead of interpolating the step (which is up to
-  7 % off there).
+* Visibility is a step function of the shape. In the actuation sequences no direct ray was
+  ever blocked (visibility 1); over 2250 equilibria spanning the actuation box with 3 N pushes,
+  12 had blocked rays (visibility >= 0.86), and grid nodes beyond the reachable states (corners
+  of the coordinate box) are blocked more. A lookup whose grid cell has a partly occluded
+  corner node ray-casts that bellows' direct term exactly on its one-bellows scene (1-4 ms;
+  0 % of bellows lookups in the bench sequences, a few % in extreme states) instead of
+  interpolating the step (up to 13 % off there).
 
 ``E = U(pose) * visibility(s, w) + indirect(s, w)``, exact at grid nodes of both tables.
 
@@ -487,8 +488,11 @@ class OpticsTables:
                 return replace(loaded, info=BuildInfo(time.perf_counter() - t0, 0, True, str(path)), layout=layout)
         tabs = OpticsTables._build_joint(mech_model, layout, actuation, res, key, engine)
         if path is not None:
-            tabs.save(path)
-            tabs = replace(tabs, info=tabs.info._replace(path=str(path)))
+            try:
+                tabs.save(path)
+                tabs = replace(tabs, info=tabs.info._replace(path=str(path)))
+            except OSError as exc:  # a read-only cache is not an error: the tables are valid
+                log.warning("could not write the optics table cache %s (%s)", path, exc)
         return tabs
 
     @staticmethod
@@ -556,7 +560,8 @@ class OpticsTables:
             np.savez(fh, **arrs)
 
     @staticmethod
-    def load(path: str | Path, *, key: str | None = None, channels: tuple[str, ...] | None = None) -> "OpticsTables | None":
+    def load(path: str | Path, *, key: str | None = None,
+             channels: tuple[str, ...] | None = None) -> "OpticsTables | None":
         """Tables from a cache file, or None if it is absent, unreadable, inconsistent or (when
         given) for another key / channel list. Never trusts a file it cannot check."""
         path = Path(path)

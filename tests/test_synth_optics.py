@@ -132,11 +132,11 @@ def test_table_error_against_direct_path(joint, tables, seq):
     ref = joint["direct"][seq]
     assert not any(tables.out_of_box(joint_coordinates(m, s)).any() for s in sts)
     rel = np.abs(look / ref - 1)
-    # measured on this coarse test grid: max ~0.3 %, mean ~0.03 % (the default grid: ~0.2 %)
+    # measured on this coarse test grid: max 0.21 %, mean 0.04 % (bench, default grid: max 0.3 %)
     assert rel.max() <= 0.01, rel.max()
     assert rel.mean() <= 0.002, rel.mean()
     dc = np.abs(_counts(joint["layout"], look) - _counts(joint["layout"], ref))
-    # measured: max ~0.3 LSB (the ADC noise is 0.5-1 LSB)
+    # measured: max 0.33 LSB (the ADC noise is 0.5-1 LSB)
     assert dc.max() <= 1.0, dc.max()
 
 
@@ -185,3 +185,22 @@ def test_bad_inputs(joint):
         TableResolution(n_bend=1)
     with pytest.raises(ConfigError):
         OpticsTables.build("joint", joint["model"], load_layout("membrane"), cache=False)
+
+
+def test_corner_states_use_exact_direct(joint, tables):
+    """Near the corners of the actuation box the visibility grid has nodes with blocked direct
+    rays (visibility is a step; those nodes mostly lie beyond the reachable states): lookups in
+    cells touching them ray-cast that bellows' direct term instead of interpolating the step."""
+    from softsense.sim import joint as J
+
+    m = joint["model"]
+    pmax = joint["act"].pressure_max
+    before = tables.stats["exact_direct"]
+    for pr in ([pmax, 0, 0], [0, pmax, 0], [0, 0, pmax], [pmax, pmax, 0]):
+        res = J.step(m, J.joint_rest_state(m), J.JointInputs(np.asarray(pr, dtype=float), 0.5))
+        assert res.converged
+        st = res.state
+        e = fast_frame_irradiance(joint["full"], joint["meshes"](m, st), {"top": _top(st)})
+        # measured: <= 0.3 % (pure interpolation of the visibility step: up to ~13 %)
+        np.testing.assert_allclose(tables.lookup(m, st), e.total, rtol=0.01)
+    assert tables.stats["exact_direct"] > before

@@ -358,26 +358,37 @@ class _Path:
 
 
 def _zero_axial(path: _Path, start: CapReaction, start_pose: tuple[float, float, float], pressure: float,
-                angle: float, length_guess: float, stiffness: float, force_tol: float,
-                max_iter: int = 10) -> tuple[CapReaction, float, float]:
-    """Secant search of the arc length where ``Q_L = 0`` at a fixed angle and pressure.
+                angle: float, stiffness: float, force_tol: float, max_iter: int = 20) -> tuple[CapReaction, float, float]:
+    """Search of the arc length where ``Q_L = 0`` at a fixed angle and pressure.
 
-    Returns (reaction at the root, its length m, the last secant stiffness N/m).
+    Starts from ``start`` (a solved pose ``start_pose = (p, L, theta)``), moves to ``angle`` at the
+    same length, then takes secant steps (first with ``stiffness`` N/m, each clipped to 0.1 L0),
+    regula falsi once the root is bracketed. Returns (reaction at the root, its length m, the last
+    secant stiffness N/m).
     """
-    L = length_guess
+    L = start_pose[1]
     cur = path.go(start, start_pose, pressure, L, angle)
+    clip = 0.1 * path.bs.geometry.free_length
+    lo = hi = None  # (L, Q) with Q < 0, Q > 0
     prev = None
     for _ in range(max_iter):
         if abs(cur.force) <= force_tol:
             return cur, L, stiffness
+        if cur.force < 0:
+            lo = (L, cur.force)
+        else:
+            hi = (L, cur.force)
         if prev is not None and prev[0] != L and (cur.force - prev[1]) / (L - prev[0]) > 0:
             stiffness = (cur.force - prev[1]) / (L - prev[0])
-        step = -cur.force / stiffness
-        step = float(np.clip(step, -0.1 * path.bs.geometry.free_length, 0.1 * path.bs.geometry.free_length))
+        L_new = L - cur.force / stiffness
+        if lo is not None and hi is not None:
+            lb, ub = sorted((lo[0], hi[0]))
+            if not lb < L_new < ub:  # outside the bracket: regula falsi
+                L_new = lo[0] - lo[1] * (hi[0] - lo[0]) / (hi[1] - lo[1])
+        L_new = float(np.clip(L_new, L - clip, L + clip))
         prev = (L, cur.force)
-        Lp = L
-        L = L + step
-        cur = path.go(cur, (pressure, Lp, angle), pressure, L, angle)
+        cur = path.go(cur, (pressure, L, angle), pressure, L_new, angle)
+        L = L_new
     if abs(cur.force) <= 10 * force_tol:
         return cur, L, stiffness
     raise FitError(f"free-axial-force search did not converge at p = {pressure / 1e3:.1f} kPa, "
@@ -436,19 +447,19 @@ def bellows_virtual_tests(bs: BellowsShell, *, axial_pressure: np.ndarray, axial
                 e_cur = float(ae[i])
                 force[i] = cur.force
     moment = np.zeros_like(bp)
-    k_guess = None
+    free, free_pose, k_guess = None, None, None
     for p in np.unique(bp):
-        b0 = blocked[float(p)]
-        if k_guess is None:  # tangent axial stiffness from one probe
-            probe = path.go(b0, (float(p), L0, 0.0), float(p), L0 * 1.02, 0.0)
-            k_guess = max((probe.force - b0.force) / (0.02 * L0), 1e-3)
-        tol = axial_tol
-        cur, L, k_guess = _zero_axial(path, b0, (float(p), L0, 0.0), float(p), 0.0, L0 - b0.force / k_guess,
-                                      k_guess, tol)
-        th = 0.0
+        if free is None:  # first pressure: from the blocked state, tangent stiffness from one probe
+            free, free_pose = blocked[float(p)], (float(p), L0, 0.0)
+            probe = path.go(free, free_pose, float(p), L0 * 1.02, 0.0)
+            k_guess = max((probe.force - free.force) / (0.02 * L0), 1e-3)
+        # free elongation at p, continued from the previous pressure's free state
+        free, L, k_guess = _zero_axial(path, free, free_pose, float(p), 0.0, k_guess, axial_tol)
+        free_pose = (float(p), L, 0.0)
+        cur, th = free, 0.0
         idx = np.flatnonzero(bp == p)
         for i in idx[np.argsort(ba[idx], kind="stable")]:
-            cur, L, k_guess = _zero_axial(path, cur, (float(p), L, th), float(p), float(ba[i]), L, k_guess, tol)
+            cur, L, k_guess = _zero_axial(path, cur, (float(p), L, th), float(p), float(ba[i]), k_guess, axial_tol)
             th = float(ba[i])
             moment[i] = cur.moment
     log.info("bellows virtual tests: %d shell solves", path.solves)
