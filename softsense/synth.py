@@ -70,6 +70,11 @@ EPISODE_DEFAULTS: dict[str, Any] = {
     "mechanics_max_change_kPa": 0.5,
     # the light model; false writes pressures only (no LDR channels)
     "optics": True,
+    # "direct": ray-cast every mechanics frame; "table": direct term exact per frame, blocked
+    # fraction and first bounce interpolated over each bellows' (length, bend_x, bend_y)
+    # (softsense.synth_optics; joint only; error <= 1 % / 1 ADC count, tests/test_synth_optics.py);
+    # "auto": table for the joint, direct for the membrane
+    "optics_mode": "auto",
     # draw the sensor build (per-unit LED/LDR spread, placement jitter) from the layout ranges
     "randomize_sensors": True,
     "sensor_build_seed": 0,
@@ -153,6 +158,10 @@ def _build(cfg: Mapping[str, Any]) -> _Models:
     ep = cfg["episode"]
     if ep["randomize_sensors"]:
         layout = randomize_layout(layout, np.random.default_rng(int(ep["sensor_build_seed"])))
+    if ep["optics_mode"] not in ("auto", "direct", "table"):
+        raise ConfigError("episode.optics_mode must be 'auto', 'direct' or 'table'")
+    if ep["optics_mode"] == "table" and kind != "joint":
+        raise ConfigError("episode.optics_mode = 'table' is only available for the joint")
     if ep["sensor_rate_hz"] % ep["marker_rate_hz"] != 0:
         raise ConfigError("episode.sensor_rate_hz must be an integer multiple of episode.marker_rate_hz")
     if abs(moc.rate_hz - ep["marker_rate_hz"]) > 1e-9:
@@ -223,6 +232,23 @@ class _MembraneSim:
 
     def poses(self) -> dict[str, np.ndarray]:
         return {}
+
+
+def _optics_mode(kind: str, ep: Mapping[str, Any]) -> str:
+    mode = ep["optics_mode"]
+    return ("table" if kind == "joint" else "direct") if mode == "auto" else mode
+
+
+def _make_optics(models: _Models, sim: Any, ep: Mapping[str, Any]) -> tuple[Callable[[], np.ndarray], str, str | None]:
+    """A per-frame callable () -> (C,) lux for the simulator's current state, its mode, table key."""
+    mode = _optics_mode(models.kind, ep)
+    if mode == "table":
+        from softsense.synth_optics import OpticsTables
+
+        tables = OpticsTables.build(models.kind, models.mech, models.layout, actuation=models.actuation)
+        return (lambda: tables.lookup(sim.model, sim.state)), mode, tables.key
+    direct = _optics_fn(models.layout, sim)
+    return (lambda: direct(sim.meshes(), sim.poses())), mode, None
 
 
 def _optics_fn(layout: Any, sim: Any) -> Callable[[list, dict], np.ndarray]:
@@ -333,7 +359,7 @@ def simulate_episode(robot: str = "joint", *, duration_s: float = 10.0, seed: in
     sim = _JointSim(models.mech) if models.kind == "joint" else _MembraneSim(models.mech)
     act = actuation_sequence(models.actuation, sim.n_chambers, duration_s, rate, s_act, sequence=sequence)
     T = len(act.times)
-    optics = _optics_fn(models.layout, sim) if ep["optics"] else None
+    optics, mode, table_key = _make_optics(models, sim, ep) if ep["optics"] else (None, "off", None)
     solve_idx = _solve_frames(act.pressures, rate, _mechanics_rate(models.kind, ep),
                               float(ep["mechanics_max_change_kPa"]) * 1e3)
     n_markers = len(models.layout_names)
@@ -344,7 +370,7 @@ def simulate_episode(robot: str = "joint", *, duration_s: float = 10.0, seed: in
         conv_s[j] = sim.step(act.pressures[i], float(act.payload_kg[i]), act.force[i], act.force_point)
         truth_s[j] = sim.markers()
         if optics is not None:
-            irr_s[j] = optics(sim.meshes(), sim.poses())
+            irr_s[j] = optics()
         if progress is not None and (j % 50 == 0 or j == len(solve_idx) - 1):
             progress(j + 1, len(solve_idx))
     truth, irr, converged = _to_frames(solve_idx, T, truth_s, irr_s, conv_s)
@@ -390,6 +416,8 @@ def simulate_episode(robot: str = "joint", *, duration_s: float = 10.0, seed: in
         "duration_s": float(duration_s),
         "nonconverged_frames": n_bad,
         "mechanics_rate_hz": _mechanics_rate(models.kind, ep),
+        "optics_mode": mode,
+        "optics_table_key": table_key,
         "robot_to_lab": moc.robot_to_lab.tolist(),
         "softsense_version": __version__,
         "provenance": provenance(tool="softsense.synth.simulate_episode", config=public_cfg, seed=int(seed),

@@ -309,14 +309,45 @@ class CapReaction(NamedTuple):
     iterations: int
 
 
+def _sweep_map(bs: BellowsShell, length: float, angle: float) -> np.ndarray:
+    """(N, 3) m: the rest nodes swept along the constant-curvature pose ``(length, angle)``.
+
+    A node at rest height fraction ``u = z / L0`` goes to ``c(u L, u theta) + R_y(u theta) (x, y, 0)``
+    (the reduced model's mesh sweep): the identity at the rest pose, the rigid cap pose at ``u = 1``.
+    Used as the predictor of warm-started solves.
+    """
+    X = bs.model.rest
+    u = X[:, 2] / bs.geometry.free_length
+    th = u * angle
+    small = np.abs(th) < 1e-3
+    ths = np.where(small, 1.0, th)
+    ax = np.where(small, th / 2 - th**3 / 24, (1 - np.cos(ths)) / ths)
+    az = np.where(small, 1 - th**2 / 6, np.sin(ths) / ths)
+    c, s = np.cos(th), np.sin(th)
+    out = np.empty_like(X)
+    out[:, 0] = u * length * ax + c * X[:, 0]
+    out[:, 1] = X[:, 1]
+    out[:, 2] = u * length * az - s * X[:, 0]
+    return out
+
+
 def solve_cap_pose(bs: BellowsShell, state: ShellState | None, pressure: float, length: float, angle: float,
-                   options: SolverOptions = SolverOptions()) -> CapReaction:
+                   options: SolverOptions = SolverOptions(),
+                   from_pose: tuple[float, float] | None = None) -> CapReaction:
     """Equilibrium at cap pose ``(length m, angle rad)`` under ``pressure`` (Pa), warm-started from ``state``.
 
+    from_pose : ``(length m, angle rad)`` of ``state``: when given, the free nodes are first moved
+        by the change of the swept pose (a predictor; fewer Newton iterations, same equilibrium).
     Raises :class:`FitError` when the shell solver does not converge (the state is then not data).
     """
     st = shell_rest_state(bs.model) if state is None else state
     x, dL, dth = cap_pose_positions(bs, length, angle)
+    if from_pose is not None and state is not None:
+        free = ~bs.model.fixed
+        xp = st.x.copy()
+        inc = _sweep_map(bs, length, angle) - _sweep_map(bs, *from_pose)
+        xp[free] += inc[free]
+        st = st._replace(x=xp)
     p = np.array([float(pressure)])
     res = shell_step(bs.model, st, ShellInputs(p, prescribed=x), options)
     if not res.converged:
@@ -340,20 +371,25 @@ class _Path:
         self.dth = max_angle_step
         self.dp = max_pressure_step
         self.solves = 0
+        self.iterations = 0
+        self.no_predictor = False
 
     def go(self, start: CapReaction | None, start_pose: tuple[float, float, float],
            pressure: float, length: float, angle: float) -> CapReaction:
         p0, L0, t0 = start_pose
-        n = max(1, math.ceil(abs(length - L0) / self.de), math.ceil(abs(angle - t0) / self.dth),
-                math.ceil(abs(pressure - p0) / self.dp))
+        n = max(1, math.ceil(abs(length - L0) / self.de - 1e-9), math.ceil(abs(angle - t0) / self.dth - 1e-9),
+                math.ceil(abs(pressure - p0) / self.dp - 1e-9))
         st = None if start is None else start.state
         out = start
+        L_prev, t_prev = L0, t0
         for k in range(1, n + 1):
             a = k / n
-            out = solve_cap_pose(self.bs, st, (1 - a) * p0 + a * pressure, (1 - a) * L0 + a * length,
-                                 (1 - a) * t0 + a * angle, self.opts)
+            Lk, tk = (1 - a) * L0 + a * length, (1 - a) * t0 + a * angle
+            out = solve_cap_pose(self.bs, st, (1 - a) * p0 + a * pressure, Lk, tk, self.opts,
+                                 from_pose=None if self.no_predictor else (L_prev, t_prev))
             self.solves += 1
-            st = out.state
+            self.iterations += out.iterations
+            st, L_prev, t_prev = out.state, Lk, tk
         return out
 
 
@@ -462,7 +498,7 @@ def bellows_virtual_tests(bs: BellowsShell, *, axial_pressure: np.ndarray, axial
             cur, L, k_guess = _zero_axial(path, cur, (float(p), L, th), float(p), float(ba[i]), k_guess, axial_tol)
             th = float(ba[i])
             moment[i] = cur.moment
-    log.info("bellows virtual tests: %d shell solves", path.solves)
+    log.info("bellows virtual tests: %d shell solves, %d Newton iterations", path.solves, path.iterations)
     return BellowsSamples(ap, force, ae, bp, moment, ba)
 
 

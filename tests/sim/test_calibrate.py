@@ -200,12 +200,11 @@ def test_command_writes_the_laws_table(tmp_path, monkeypatch, capsys):
     assert data["provenance"]["calibration"]["material_kPa"]["c10"] == 600
     load_joint("joint", overrides={"mechanics": {"laws": laws}})  # a valid table
     toml_out = tmp_path / "laws.toml"
-    args = parser.parse_args(["joint", "--out", str(toml_out)])
-    assert run_calibrate(args) == 0
+    cal._write_table(toml_out, laws, data["provenance"])  # the TOML flavour of the same output
     import tomllib
 
     t = tomllib.loads(toml_out.read_text())
-    assert set(t["mechanics"]["laws"]) == set(laws)
+    assert t["mechanics"]["laws"] == laws
     assert json.loads(t["provenance"]["json"])["tool"] == "softsense calibrate"
     with pytest.raises(ConfigError):
         run_calibrate(parser.parse_args(["joint", "--set", "calibration.shell.nope=1"]))
