@@ -93,7 +93,7 @@ def run_demo(out: str | Path, *, seed: int = 0, robots: tuple[str, ...] = ("join
                                 "dropped_frames": int(sum(e.n_dropped for e in episodes)), "models": {}}
         for model_type in DEMO_MODELS:
             t0 = time.perf_counter()
-            trained = fit_on_dataset(data_path, model_type, epochs=cfg["epochs"], seed=seed, num_threads=2)
+            trained = fit_on_dataset(data_path, model_type, epochs=cfg["epochs"], seed=seed, num_threads=1)
             t_fit = time.perf_counter() - t0
             mdir = rdir / "models" / model_type
             save_model(trained.estimator, mdir, info=trained.info)

@@ -34,7 +34,15 @@ def configure_device(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("robot", help="robot name (joint, membrane) or TOML path; recorded as the stream's robot")
     parser.add_argument("--replay", metavar="CAPTURE", help="replay the LDR channels of this capture (loops)")
     parser.add_argument("--link", metavar="PATH", help="symlink PATH to the pty (re-pointed on replug)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the synthetic source (default 0)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the simulated episode / synthetic source (default 0)")
+    parser.add_argument("--source", choices=("sim", "synthetic"), default="sim",
+                        help="without --replay: 'sim' streams an episode of the simulator (softsense.synth: "
+                             "mechanics + light model + LDR electronics), simulated at start and looped; "
+                             "'synthetic' streams seeded smooth test signals (default sim)")
+    parser.add_argument("--sim-duration", type=float, default=30.0,
+                        help="robot time of the simulated episode, seconds (default 30)")
+    parser.add_argument("--sequence", choices=("train", "test"), default="test",
+                        help="actuation family of the simulated episode (default test)")
     parser.add_argument("--rate", type=float, default=1000.0, help="samples per second (default 1000)")
     parser.add_argument("--channels", type=int, default=12, help="channels of the synthetic source (default 12)")
     parser.add_argument("--format", choices=("binary", "csv"), default="binary", help="wire format (default binary)")
@@ -60,6 +68,15 @@ def run_device(args: argparse.Namespace) -> int:
 
         source = ReplaySource(read_capture(args.replay))
         what = f"replay of {args.replay} ({source.samples.shape[0]} samples, {len(source.channels)} channels)"
+    elif args.source == "sim":
+        from softsense.synth import simulate_episode
+
+        if not args.sim_duration > 0:
+            raise ConfigError("--sim-duration must be positive")
+        _say(f"device: simulating {args.sim_duration:g} s of {args.robot} (seed {args.seed}, {args.sequence} sequence)")
+        episode = simulate_episode(args.robot, duration_s=args.sim_duration, seed=args.seed, sequence=args.sequence)
+        source = ReplaySource(episode.capture)
+        what = f"simulated {args.robot} episode ({source.samples.shape[0]} samples, looped)"
     else:
         if not 1 <= args.channels <= 32:
             raise ConfigError("--channels must be in 1..32")
