@@ -33,7 +33,7 @@ from softsense.capture.types import Capture
 from softsense.errors import ConfigError, FitError, FormatError
 from softsense.provenance import provenance, to_json
 from softsense.shape import summarize_errors, surface_error_mm
-from softsense.targets import (TARGET_TYPES, JointTargets, MembraneTargets, compute_targets, target_names,
+from softsense.targets import (TARGET_TYPES, JointTargets, MembraneTargets, compute_targets, parse_grid, target_names,
                                targets_to_vector)
 
 __all__ = ["configure_fit_shape", "run_fit_shape", "parse_grid", "write_targets", "TARGETS_FORMAT"]
@@ -42,18 +42,6 @@ TARGETS_FORMAT = "softsense-targets"
 _CHUNK = 20_000          # marker frames per progress step
 
 
-def parse_grid(text: str) -> tuple[int, int]:
-    """``"5x5"`` (or ``"5"``) -> (5, 5): the Bézier control grid (m + 1, n + 1)."""
-    parts = str(text).lower().replace("*", "x").split("x")
-    try:
-        vals = tuple(int(p) for p in parts)
-    except ValueError:
-        raise ConfigError(f"--grid {text!r}: expected MxN, e.g. 5x5") from None
-    if len(vals) == 1:
-        vals = vals * 2
-    if len(vals) != 2 or min(vals) < 1:
-        raise ConfigError(f"--grid {text!r}: expected MxN with M, N >= 1, e.g. 5x5")
-    return vals  # type: ignore[return-value]
 
 
 def configure_fit_shape(parser: argparse.ArgumentParser) -> None:
@@ -234,7 +222,10 @@ def run_fit_shape(args: argparse.Namespace) -> int:
             raise ConfigError("--grid applies to the membrane only (the joint's targets are R, T)")
         grid = (0, 0)
     else:
-        grid = parse_grid(args.grid or "5x5")
+        try:
+            grid = parse_grid(args.grid or "5x5")
+        except ConfigError as exc:  # name the option: "--grid 'five': expected MxN"
+            raise ConfigError(f"--{exc}") from None
         n_grid = len(layout.groups["grid"])
         if grid[0] * grid[1] > n_grid:
             raise ConfigError(f"--grid {grid[0]}x{grid[1]} has {grid[0] * grid[1]} control points, more than "

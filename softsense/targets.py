@@ -15,13 +15,14 @@ from __future__ import annotations
 
 import warnings
 from pathlib import Path
+from collections.abc import Sequence
 from typing import NamedTuple
 
 import numpy as np
 
 from softsense.assets import MarkerLayout, marker_layout
 from softsense.capture.types import Capture, Markers
-from softsense.errors import FormatError, LayoutMismatchError
+from softsense.errors import ConfigError, FormatError, LayoutMismatchError
 from softsense.shape import (fit_bezier_batch, fit_rigid_batch, joint_frame, membrane_frame,
                              to_frame_batch, uv_from_planar)
 
@@ -38,6 +39,7 @@ __all__ = [
     "vector_to_targets",
     "target_names",
     "target_dim",
+    "parse_grid",
 ]
 
 #: robot kind -> target type
@@ -304,3 +306,21 @@ def target_names(robot: str | MarkerLayout, grid=(5, 5)) -> tuple[str, ...]:
     a, b = (int(g) for g in grid)
     return tuple(f"c{i}_{j}_{ax}" for i in range(a) for j in range(b) for ax in "xyz")
 
+
+def parse_grid(text: "str | Sequence[int]") -> tuple[int, int]:
+    """The Bézier control grid (m + 1, n + 1) from ``"5x5"``, ``"5"`` (square) or ``(5, 5)``.
+
+    :class:`ConfigError` unless it is two integers >= 2 (a patch needs two control points a side).
+    """
+    try:
+        if isinstance(text, str):
+            parts = [int(p) for p in text.lower().replace("*", "x").split("x")]
+        else:
+            parts = [int(p) for p in text]
+    except (TypeError, ValueError):
+        raise ConfigError(f"grid {text!r}: expected MxN, e.g. 5x5") from None
+    if len(parts) == 1:
+        parts = parts * 2
+    if len(parts) != 2 or min(parts) < 2:
+        raise ConfigError(f"grid {text!r}: expected MxN with M, N >= 2, e.g. 5x5")
+    return parts[0], parts[1]

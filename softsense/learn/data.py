@@ -34,6 +34,7 @@ from softsense.capture.types import SENSOR_DEVICE, Capture
 from softsense.capture.windows import sensor_windows
 from softsense.errors import ConfigError, FormatError, LayoutMismatchError
 from softsense.provenance import provenance
+from softsense.targets import parse_grid
 
 __all__ = [
     "EpisodeReport",
@@ -145,18 +146,6 @@ class ShapeTargets(NamedTuple):
     target_names: tuple[str, ...]
 
 
-def parse_grid(text: str | Sequence[int]) -> tuple[int, int]:
-    """``"5x5"`` or ``(5, 5)`` -> (5, 5); :class:`ConfigError` unless two ints >= 2."""
-    try:
-        if isinstance(text, str):
-            a, b = (int(p) for p in text.lower().replace("*", "x").split("x"))
-        else:
-            a, b = (int(p) for p in text)
-    except (TypeError, ValueError):
-        raise ConfigError(f"grid must look like 5x5, got {text!r}") from None
-    if a < 2 or b < 2:
-        raise ConfigError(f"grid must be at least 2x2, got {a}x{b}")
-    return a, b
 
 
 def capture_targets(capture: Capture, layout: MarkerLayout, grid: tuple[int, int] = (5, 5)) -> ShapeTargets:

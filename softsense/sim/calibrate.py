@@ -29,6 +29,16 @@ so ``Q_L = -axial_force(laws, e, p)`` and, where ``Q_L = 0`` (axial force free),
 ``Q_theta = bending_moment(laws, theta, p)``: the sign conventions of
 :class:`~softsense.sim.bellows.BellowsSamples` (blocked force at e = 0 is ``-p A_eff``).
 
+The constant-curvature pose is (nearly) the pure-moment state of the shell: at 20 degrees the
+cap's lateral reaction is ~2 % of ``M / L`` (a rotation about the cap centre without the arc's
+lateral offset would add the reduced model's shear to the bending test).
+
+Mesh: ``n_around`` x ``rings_per_convolution`` (default 32 x 8, 1,570 nodes; a full default
+calibration takes ~15-25 s on one core). The hinge-bending shell is sensitive to triangle aspect
+ratio: flat triangles (16 x 8: hoop edge 4x the meridional one) are 30-40 % too stiff; with the
+hoop edge <= ~2x the meridional one the fitted laws are within ~1-6 % of a 64 x 16 mesh
+(``bench/calibrate_bellows.py``).
+
 Units: SI inside; the ``[mechanics.laws]`` / ``[calibration]`` tables are in file units
 (mm, kPa, degrees) as everywhere else.
 """
@@ -97,10 +107,12 @@ _DEG = math.pi / 180.0
 DEFAULT_MATERIAL = Yeoh(500e3, 0.0, 10e3)
 
 #: The ``[calibration]`` table (file units) and its defaults. ``shell.wall_thickness_mm`` 0 means
-#: "[mechanics] bellows_wall_thickness_mm".
+#: "[mechanics] bellows_wall_thickness_mm". The strains reach the free elongation at 60 kPa
+#: (e ~ 0.53 with the default rubber); the bending tests run at free axial force, so they span the
+#: same lengths. The 32 x 8 mesh is within ~1-5 % of a 48 x 12 one in every fitted law.
 CALIBRATION_DEFAULTS: dict[str, Any] = {
     "pressures_kPa": [0.0, 20.0, 40.0, 60.0],
-    "strains": [-0.2, -0.1, 0.0, 0.1, 0.2, 0.3],
+    "strains": [-0.2, -0.1, 0.0, 0.1, 0.2, 0.3, 0.4, 0.5],
     "bend_pressures_kPa": [0.0, 30.0, 60.0],
     "bend_angles_deg": [10.0, 20.0],
     "shell": {
@@ -110,7 +122,7 @@ CALIBRATION_DEFAULTS: dict[str, Any] = {
         "wall_thickness_mm": 0.0,
         "density_kg_m3": 1100.0,
         "bending_scale": 1.0,
-        "n_around": 16,
+        "n_around": 32,
         "rings_per_convolution": 8,
     },
 }
@@ -198,14 +210,19 @@ class BellowsShell(NamedTuple):
     geometry: BellowsGeometry
 
 
-def bellows_shell_model(model_or_params: Any = "joint", *, n_around: int = 16, rings_per_convolution: int = 8,
+def bellows_shell_model(model_or_params: Any = "joint", *, n_around: int = 32, rings_per_convolution: int = 8,
                         material: Yeoh | None = None, wall_thickness: float | None = None,
                         density: float = 1100.0, bending_scale: float = 1.0) -> BellowsShell:
     """Closed shell mesh of one bellows wall, bottom clamped, top cap rigid (prescribed).
 
     model_or_params : see :func:`bellows_geometry`
-    n_around : nodes per ring (>= 6); rings_per_convolution : rings per convolution (>= 4);
-        nodes ``(convolutions rings_per_convolution + 1) n_around + 2``
+    n_around : nodes per ring (>= 6); rings_per_convolution : rings per convolution (>= 4), equally
+        spaced in ``u`` (denser in arc length at the crests and valleys, where the wall bends most);
+        nodes ``(convolutions rings_per_convolution + 1) n_around + 2``. Keep the triangles' hoop
+        edge within ~2x their meridional one (``n_around ~ 4 rings_per_convolution`` for the joint's
+        bellows): flat triangles (e.g. 16 x 8) make the hinge-bending shell 30-40 % too stiff
+        axially and in bending, and up to 3x too stiff in the axial tangent under pressure
+        (bench/calibrate_bellows.py).
     material : the rubber's Yeoh law, Pa (default :data:`DEFAULT_MATERIAL`, an estimate)
     wall_thickness : m (default: the model's ``bellows_wall_thickness_mm``)
     density : kg/m^3 (only used with gravity, which is off here); bending_scale : see
@@ -372,7 +389,6 @@ class _Path:
         self.dp = max_pressure_step
         self.solves = 0
         self.iterations = 0
-        self.no_predictor = False
 
     def go(self, start: CapReaction | None, start_pose: tuple[float, float, float],
            pressure: float, length: float, angle: float) -> CapReaction:
@@ -386,7 +402,7 @@ class _Path:
             a = k / n
             Lk, tk = (1 - a) * L0 + a * length, (1 - a) * t0 + a * angle
             out = solve_cap_pose(self.bs, st, (1 - a) * p0 + a * pressure, Lk, tk, self.opts,
-                                 from_pose=None if self.no_predictor else (L_prev, t_prev))
+                                 from_pose=(L_prev, t_prev))
             self.solves += 1
             self.iterations += out.iterations
             st, L_prev, t_prev = out.state, Lk, tk
@@ -650,9 +666,6 @@ def run_calibrate(args: argparse.Namespace) -> int:
         raise ConfigError(f"calibrate: {args.robot!r} is not a joint robot")
     base = copy.deepcopy(spec)
     base["calibration"] = _calibration_table(spec)
-    if base["calibration"]["shell"]["wall_thickness_mm"] <= 0:
-        base["calibration"]["shell"]["wall_thickness_mm"] = float(
-            spec.get("mechanics", {}).get("bellows_wall_thickness_mm", 1.5))
     base.setdefault("mechanics", {}).setdefault("laws", {})
     sets = parse_sets(args.sets) if args.sets else {}
     laws_sets = sets.get("mechanics", {}).get("laws", {}) if isinstance(sets.get("mechanics"), dict) else {}
@@ -669,8 +682,9 @@ def run_calibrate(args: argparse.Namespace) -> int:
     res = calibrate_bellows(model)
     print(f"shell bellows: {res.info['nodes']} nodes, {res.info['mesh']}, material {res.info['material_kPa']} kPa, "
           f"{res.info['seconds']:.1f} s")
-    print(f"blocked-force A_eff (mm^2) by pressure (kPa): {res.info['blocked_area_mm2']}; "
-          f"mean of valley/crest areas {res.info['mean_area_mm2']:.1f}")
+    areas = ", ".join(f"{v:.0f} at {k} kPa" for k, v in res.info["blocked_area_mm2"].items())
+    print(f"blocked-force A_eff: {areas} (mm^2); mean of the valley/crest circle areas "
+          f"{res.info['mean_area_mm2']:.0f} mm^2")
     print(f"{'[mechanics.laws]':<50}{'current':>14}{'calibrated':>14}")
     for k, v in res.config_table.items():
         print(f"{k:<50}{current[k]:>14.6g}{v:>14.6g}")

@@ -29,7 +29,7 @@ DEG = np.pi / 180
 
 @pytest.fixture(scope="module")
 def bs():
-    return bellows_shell_model("joint")  # default coarse mesh, 16 x 8
+    return bellows_shell_model("joint")  # default mesh, 32 x 8
 
 
 @pytest.fixture(scope="module")
@@ -70,11 +70,12 @@ def test_cap_pose_is_rigid_and_derivatives_match(bs):
 
 
 def test_blocked_force_is_minus_p_times_effective_area(bs):
-    # (a) e = 0: F = -p A_eff. Measured (16 x 8 mesh, C10 500 kPa): A_eff = 0.94 (2 kPa), 0.94 (20),
-    # 1.02 (40), 1.12 (60 kPa) x the mean of the valley/crest circle areas. Below the mean at low
-    # pressure (the polygonal rings are inscribed in the circles; the flanks' pressure splits between
-    # the caps not exactly at the mean radius), then growing with pressure as the crests balloon
-    # (membrane hoop stretch of a soft rubber wall): tolerance 15 %.
+    # (a) e = 0: F = -p A_eff. Measured (32 x 8 mesh, C10 500 kPa): A_eff = 0.887 (2 kPa), 0.952 (20),
+    # 1.038 (40), 1.103 (60 kPa) x the mean of the valley/crest circle areas (901 mm^2). A corrugated
+    # bellows' A_eff is not exactly the mean area: how the pressure on each flank splits between the
+    # two caps depends on the flank's bending (here 11 % below at low pressure, the 32-gon rings
+    # lose only 0.6 %); it then grows with pressure as the crests balloon (hoop stretch of a soft
+    # rubber wall: +25 % from 2 to 60 kPa). Tolerance 15 %.
     g = bs.geometry
     L0 = g.free_length
     prev, areas = None, []
@@ -102,6 +103,14 @@ def test_reactions_are_derivatives_of_the_equilibrium_energy(bs):
     assert (tp - tm) / (2 * ht) == pytest.approx(base.moment, rel=1e-4, abs=1e-7)
 
 
+def test_constant_curvature_pose_is_nearly_a_pure_moment(bs):
+    # the bending family has (almost) no lateral reaction: measured 1-2 % of M / L0 up to 20 deg
+    L0 = bs.geometry.free_length
+    r = solve_cap_pose(bs, None, 0.0, 0.997 * L0, 10 * DEG)
+    assert r.moment > 0 and abs(r.force) < 0.1
+    assert abs(r.lateral) < 0.05 * r.moment / L0
+
+
 def test_virtual_test_signs_and_order(calib):
     s = calib.samples
     zero_p = s.axial_pressure == 0
@@ -122,7 +131,7 @@ def test_virtual_test_signs_and_order(calib):
 def test_fitted_laws_reproduce_the_virtual_samples(calib):
     # (c) the reduced laws have no p^2 term for the growing A_eff and a symmetric (cubic) axial
     # law where the shell is softer in compression than in tension: measured max axial residual
-    # 5.8 % of the largest force, bending 2.3 % of the largest moment (default grid 6.3 %, 2.4 %)
+    # 5.2 % of the largest force, bending 0.4 % of the largest moment (default grid: 5.0 %, 1.9 %)
     s, L = calib.samples, calib.laws
     f_law = -axial_force(L, s.axial_strain, s.axial_pressure)
     m_law = bending_moment(L, s.bend_angle, s.bend_pressure)
