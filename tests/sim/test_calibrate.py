@@ -93,7 +93,8 @@ def test_blocked_force_is_minus_p_times_effective_area(bs):
 def test_reactions_are_derivatives_of_the_equilibrium_energy(bs):
     # (b) envelope theorem: dPsi*/dL = Q_L and dPsi*/dtheta = Q_theta at fixed pressure
     p, L, th = 30 * KPA, bs.geometry.free_length * 1.1, 10 * DEG
-    base = solve_cap_pose(bs, None, p, L, th)
+    L0 = bs.geometry.free_length
+    base = solve_cap_pose(bs, shell_rest_state(bs.model), p, L, th, from_pose=(L0, 0.0))
     h, ht = 2e-5, 2e-3
     ep = solve_cap_pose(bs, base.state, p, L + h, th).energy
     em = solve_cap_pose(bs, base.state, p, L - h, th).energy
@@ -106,7 +107,7 @@ def test_reactions_are_derivatives_of_the_equilibrium_energy(bs):
 def test_constant_curvature_pose_is_nearly_a_pure_moment(bs):
     # the bending family has (almost) no lateral reaction: measured 1-2 % of M / L0 up to 20 deg
     L0 = bs.geometry.free_length
-    r = solve_cap_pose(bs, None, 0.0, 0.997 * L0, 10 * DEG)
+    r = solve_cap_pose(bs, shell_rest_state(bs.model), 0.0, 0.997 * L0, 10 * DEG, from_pose=(L0, 0.0))
     assert r.moment > 0 and abs(r.force) < 0.1
     assert abs(r.lateral) < 0.05 * r.moment / L0
 
@@ -198,7 +199,8 @@ def test_command_writes_the_laws_table(tmp_path, monkeypatch, capsys):
     parser = argparse.ArgumentParser()
     configure_calibrate(parser)
     out = tmp_path / "laws.json"
-    args = parser.parse_args(["joint", "--out", str(out), "--set", "calibration.shell.c10_kPa=600"])
+    args = parser.parse_args(["joint", "--out", str(out), "--set", "calibration.shell.c10_kPa=600",
+                              "--set", "calibration.shell.n_around=16", "--set", "calibration.shell.rings_per_convolution=4"])
     assert run_calibrate(args) == 0
     text = capsys.readouterr().out
     assert "axial_stiffness_N_per_mm" in text and "calibrated" in text
@@ -207,6 +209,7 @@ def test_command_writes_the_laws_table(tmp_path, monkeypatch, capsys):
     assert set(laws) == set(laws_to_config(load_joint().laws))
     assert data["provenance"]["tool"] == "softsense calibrate"
     assert data["provenance"]["calibration"]["material_kPa"]["c10"] == 600
+    assert data["provenance"]["calibration"]["mesh"]["n_around"] == 16
     load_joint("joint", overrides={"mechanics": {"laws": laws}})  # a valid table
     toml_out = tmp_path / "laws.toml"
     cal._write_table(toml_out, laws, data["provenance"])  # the TOML flavour of the same output
