@@ -27,6 +27,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "inspect": ("softsense.capture.commands:inspect", "describe capture files (Nexus CSV, C3D, HDF5, sensor logs)"),
     "fit-shape": ("softsense.shape_commands:fit_shape", "turn marker trajectories into shape targets, report fit errors"),
     "simulate": ("softsense.synth_commands:simulate", "simulate a robot and write synthetic Vicon captures"),
+    "calibrate": ("softsense.sim.calibrate:calibrate", "calibrate the joint's bellows laws against a shell model of one bellows"),
     "dataset": ("softsense.learn.commands:dataset", "captures -> HDF5 training dataset (shape targets + sensor windows)"),
     "train": ("softsense.learn.commands:train", "train a model (lstm, fnn, svr, svr-nystroem, mvlr) on a dataset"),
     "evaluate": ("softsense.learn.commands:evaluate", "the paper's error metrics of a model on a dataset split"),
