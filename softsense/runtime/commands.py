@@ -107,6 +107,8 @@ def run_device(args: argparse.Namespace) -> int:
 # softsense live
 # ---------------------------------------------------------------------------------------------
 def configure_live(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--backend", choices=("auto", "numpy", "torchscript"), default="auto",
+                        help="inference path: auto prefers the numpy forward pass of LSTM/FNN weights (default)")
     parser.add_argument("--port", required=True, help="serial port (or pty / symlink from `softsense device`)")
     parser.add_argument("--model", required=True, metavar="MODEL_DIR", help="exported model directory")
     parser.add_argument("--rate", default="50", help="predictions per second, or 'every' (default 50)")
@@ -184,7 +186,7 @@ def run_live(args: argparse.Namespace) -> int:
     from softsense.runtime.serial_reader import SerialReader
 
     rate = _parse_rate(args.rate)
-    model = load_model(args.model)
+    model = load_model(args.model, backend=args.backend)
     spec = model.spec
     if model.backend == "torchscript":
         import torch

@@ -238,17 +238,30 @@ def _load_safetensors(path: Path, spec: ModelSpec) -> Callable[[np.ndarray], np.
     return fn
 
 
-def load_model(model_dir: str | Path) -> LiveModel:
-    """Load a model directory (``model.json`` + ``model.ts`` or ``weights.npz``).
+def load_model(model_dir: str | Path, backend: str = "auto") -> LiveModel:
+    """Load a model directory (``model.json`` + ``model.ts``, ``weights.npz`` or ``weights.safetensors``).
 
+    backend : ``"auto"`` (default) prefers the numpy forward pass of ``weights.safetensors`` for
+    LSTM/FNN models (no torch at run time; bench/learn_speed.py measured p99 0.11 ms for the
+    paper's LSTM against ~0.5 ms through TorchScript), then ``model.ts``, then ``weights.npz``;
+    ``"numpy"`` or ``"torchscript"`` force one path.
     Raises :class:`softsense.errors.FormatError` for a missing or malformed directory.
     """
     model_dir = Path(model_dir)
+    if backend not in ("auto", "numpy", "torchscript"):
+        raise FormatError(model_dir, f"unknown backend {backend!r}", expected="auto, numpy or torchscript")
     spec = _spec_from_json(model_dir / "model.json")
     ts = model_dir / "model.ts"
     npz = model_dir / "weights.npz"
     st = model_dir / "weights.safetensors"
-    if ts.is_file():
+    numpy_ok = st.is_file() and spec.model_type in ("fnn", "lstm")
+    if backend == "torchscript" and not ts.is_file():
+        raise FormatError(model_dir, "no model.ts for the torchscript backend")
+    if backend == "numpy" and not (numpy_ok or npz.is_file()):
+        raise FormatError(model_dir, "no weights.safetensors (fnn, lstm) or weights.npz for the numpy backend")
+    if numpy_ok and backend in ("auto", "numpy"):
+        fn, backend = _load_safetensors(st, spec), "numpy_forward"
+    elif ts.is_file() and backend in ("auto", "torchscript"):
         fn, backend = _load_torchscript(ts, spec), "torchscript"
     elif npz.is_file() and spec.model_type == "mvlr":
         fn, backend = _load_mvlr(npz, spec), "mvlr"
