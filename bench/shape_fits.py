@@ -6,7 +6,7 @@ import sys, time, json
 sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parents[1] / "tests" / "shape"))
 import numpy as np
 from shape_synth import joint_capture, membrane_capture
-from softsense.shape import fit_rigid_batch, fit_bezier_batch, bezier_grid, grid_basis
+from softsense.shape import fit_rigid_batch, bezier_grid, grid_basis
 from softsense.targets import joint_targets, membrane_targets
 res = {}
 s = joint_capture(T=242_131, seed=0, noise=1e-4, gap_frac=0.001)

@@ -14,7 +14,6 @@ import signal
 import sys
 import threading
 import time
-from pathlib import Path
 
 from softsense.errors import ConfigError, SoftsenseError
 
@@ -259,24 +258,15 @@ def run_live(args: argparse.Namespace) -> int:
 
 # ---------------------------------------------------------------------------------------------
 def main(argv: list[str] | None = None) -> int:
-    """``python -m softsense.runtime.commands device|live ...`` (same as ``softsense device|live``)."""
-    parser = argparse.ArgumentParser(prog="python -m softsense.runtime.commands")
-    parser.add_argument("-v", "--verbose", action="count", default=0)
-    sub = parser.add_subparsers(dest="command", required=True)
-    configure_device(sub.add_parser("device", help="virtual sensor board on a pty"))
-    configure_live(sub.add_parser("live", help="live predictor"))
-    args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.WARNING - 10 * min(args.verbose, 2),
-                        format="%(levelname)s %(name)s: %(message)s")
-    run = run_device if args.command == "device" else run_live
-    try:
-        return int(run(args) or 0)
-    except SoftsenseError as exc:
-        print(f"softsense {args.command}: error: {exc}", file=sys.stderr)
+    """``python -m softsense.runtime.commands device|live ...``: the same as ``softsense device|live``
+    (the one CLI's dispatcher and error handling)."""
+    from softsense.cli import main as cli_main
+
+    args = list(sys.argv[1:] if argv is None else argv)
+    if not args or args[0] not in ("device", "live"):
+        print("usage: python -m softsense.runtime.commands device|live ...", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print(f"softsense {args.command}: interrupted", file=sys.stderr)
-        return 130
+    return cli_main(args)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -124,7 +124,6 @@ def _horn_core(src: np.ndarray, dst: np.ndarray, w: np.ndarray):
     Returns R (T,3,3), t (T,3), rms (T,), ok (T,), n_used (T,), reason (T,) int
     (0 ok, 1 too few points, 2 degenerate).
     """
-    T = src.shape[0]
     n_used = (w > 0).sum(axis=1)
     wsum = w.sum(axis=1)
     safe = np.where(wsum > 0, wsum, 1.0)
