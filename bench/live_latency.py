@@ -64,9 +64,26 @@ def _set_realtime(prio: int) -> bool:
         return False
 
 
-def run_one(name: str, duration: float, tmp: Path, realtime: bool, warmup_s: float = 2.0) -> dict:
+def _trained_model(directory: Path, kind: str, target: str) -> Path:
+    """A real softsense.learn model directory of the paper's size (weights.safetensors + model.ts),
+    briefly fitted on the synthetic problem; `live --backend auto` runs its numpy forward pass."""
+    from softsense.learn import make_model, save_model, synthetic_problem
+
+    prob = synthetic_problem(2000, target_type=target, seed=0)
+    est = make_model(kind, max_epochs=2, seed=0).fit(prob.X, prob.Y, spec=prob.spec)
+    channels = [f"LDR{i:02d}" for i in range(1, 13)]
+    save_model(est, directory, info={"robot": "joint" if target == "rigid" else "membrane", "channels": channels,
+                                     "sensor_rate": 1000.0, "marker_rate": 100.0})
+    return directory
+
+
+def run_one(name: str, duration: float, tmp: Path, realtime: bool, warmup_s: float = 2.0,
+            trained: bool = False) -> dict:
     kind, target = MODELS[name]
-    model_dir = write_standin_model(tmp / name, kind=kind, target_type=target, seed=1)
+    if trained:
+        model_dir = _trained_model(tmp / name, kind, target)
+    else:
+        model_dir = write_standin_model(tmp / name, kind=kind, target_type=target, seed=1)
     n_max = int((duration + warmup_s + 30) * 1000)
     write_t = np.full(n_max, np.nan)
     recv_t = np.full(n_max, np.nan)
@@ -261,14 +278,16 @@ def main() -> int:
     ap.add_argument("--duration", type=float, default=60.0, help="measured seconds per model (default 60)")
     ap.add_argument("--models", default="lstm,fnn", help="comma list of lstm, fnn")
     ap.add_argument("--realtime", action="store_true", help="SCHED_FIFO for the live reader and this bench's threads")
+    ap.add_argument("--trained", action="store_true",
+                    help="use softsense.learn model directories (numpy forward in live) instead of TorchScript stand-ins")
     args = ap.parse_args()
-    res = {"bench": "live_latency", "rate": "every", "channels": 12, "sensor_rate_hz": 1000,
+    res = {"bench": "live_latency", "rate": "every", "channels": 12, "sensor_rate_hz": 1000, "trained": args.trained,
            "realtime": args.realtime, "host": {"cpus": os.cpu_count(), "python": platform.python_version(),
                                                "loadavg_start": list(os.getloadavg())},
            "micro": micro(), "pty_transport": pty_probe(min(10.0, args.duration), args.realtime), "runs": []}
     with tempfile.TemporaryDirectory(prefix="ss_bench_") as tmp:
         for name in [m.strip() for m in args.models.split(",") if m.strip()]:
-            res["runs"].append(run_one(name, args.duration, Path(tmp), args.realtime))
+            res["runs"].append(run_one(name, args.duration, Path(tmp), args.realtime, trained=args.trained))
     res["host"]["loadavg_end"] = list(os.getloadavg())
     print(json.dumps(res, indent=1))
     return 0
