@@ -98,3 +98,17 @@ def test_every_ldr_responds_to_its_own_chamber(robot, n, per_chamber, pmax):
             own = np.abs(resp[k, per_chamber * k:per_chamber * (k + 1)]).mean()
             others = np.delete(np.abs(resp[k]), np.s_[per_chamber * k:per_chamber * (k + 1)]).mean()
             assert own > 3 * others
+
+
+@pytest.mark.slow
+def test_simulate_files_do_not_depend_on_the_number_of_workers(tmp_path):
+    from softsense.synth_commands import simulate_to_files
+
+    one = simulate_to_files("joint", duration=1.0, seed=3, out=tmp_path / "w1", episodes=2, workers=1)
+    two = simulate_to_files("joint", duration=1.0, seed=3, out=tmp_path / "w2", episodes=2, workers=2)
+    for a, b in zip(one, two):
+        ca, cb = read_capture(a["path"]), read_capture(b["path"])
+        np.testing.assert_array_equal(ca.sensors.samples, cb.sensors.samples)
+        np.testing.assert_array_equal(ca.markers.positions, cb.markers.positions)
+    assert not np.array_equal(read_capture(one[0]["path"]).sensors.samples,
+                              read_capture(one[1]["path"]).sensors.samples)
