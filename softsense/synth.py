@@ -185,7 +185,8 @@ class _JointSim:
         self.model = model
         self.state = J.joint_rest_state(model)
 
-    def step(self, pressures: np.ndarray, payload: float, force: np.ndarray, force_point: np.ndarray) -> bool:
+    def step(self, pressures: np.ndarray, payload: float, force: np.ndarray, force_point: np.ndarray,
+             dt: float = 0.0) -> bool:
         res = self._J.step(self.model, self.state, self._J.JointInputs(pressures, payload, force, force_point))
         if res.converged:
             self.state = res.state
@@ -217,8 +218,9 @@ class _MembraneSim:
         self.cache = SolverCache()
         self._frame = Mb.membrane_frame_markers(model)
 
-    def step(self, pressures: np.ndarray, payload: float, force: np.ndarray, force_point: np.ndarray) -> bool:
-        res = self._M.step(self.model, self.state, self._M.MembraneInputs(pressures), self.cache)
+    def step(self, pressures: np.ndarray, payload: float, force: np.ndarray, force_point: np.ndarray,
+             dt: float = 0.0) -> bool:
+        res = self._M.step(self.model, self.state, self._M.MembraneInputs(pressures, dt=dt), self.cache)
         if res.converged:
             self.state = res.state
         return bool(res.converged)
@@ -366,7 +368,8 @@ def simulate_episode(robot: str = "joint", *, duration_s: float = 10.0, seed: in
     conv_s = np.zeros(len(solve_idx), dtype=bool)
     irr_s = np.empty((len(solve_idx), len(models.layout.channels))) if optics else np.empty((len(solve_idx), 0))
     for j, i in enumerate(solve_idx):
-        conv_s[j] = sim.step(act.pressures[i], float(act.payload_kg[i]), act.force[i], act.force_point)
+        dt = (i - solve_idx[j - 1]) / rate if j else 0.0  # robot time since the previous solve
+        conv_s[j] = sim.step(act.pressures[i], float(act.payload_kg[i]), act.force[i], act.force_point, dt)
         truth_s[j] = sim.markers()
         if optics is not None:
             irr_s[j] = optics()

@@ -35,6 +35,7 @@ from softsense.sim.shell import (
     ShellState,
     ShellStepResult,
     SolverCache,
+    viscous_branch,
     SolverOptions,
     Yeoh,
     cavity_volumes,
@@ -78,10 +79,13 @@ class MembraneInputs(NamedTuple):
     pressures : (4,) float64, Pa, gauge pressure per module (pressure control)
     volumes : (4,) float64, m^3, or None: prescribed cavity volume per module, NaN = that module
         is pressure controlled (its pressure is then the Lagrange multiplier, reported in the state)
+    dt : float, seconds since the previous step: how long the viscoelastic branch relaxes
+        before this equilibrium (ignored unless ``[viscoelastic] enabled``)
     """
 
     pressures: np.ndarray
     volumes: np.ndarray | None = None
+    dt: float = 0.0
 
 
 
@@ -122,6 +126,8 @@ class MembraneModel:
     chamber_nodes: tuple[np.ndarray, ...] = field(repr=False)  # per module (V_k,) node ids
     chamber_faces: tuple[np.ndarray, ...] = field(repr=False)  # per module (F_k, 3) local ids
     chamber_part: tuple[np.ndarray, ...] = field(repr=False)  # per module (F_k,)
+    visc_modulus: float = 0.0  # relative modulus g of the Maxwell branch (0 = elastic)
+    visc_tau: float = 1.0  # s, its relaxation time
 
 
 # ----------------------------------------------------------------------------- configuration
@@ -139,6 +145,8 @@ _SCHEMA: dict[str, dict[str, tuple]] = {
     "environment": {"gravity_m_s2": ("nonneg",)},
     "mesh": {"cells_per_module": ("int", 2, 200)},
     "limits": {"burst_pressure_kPa": ("pos",), "min_pressure_kPa": ("any",)},
+    "viscoelastic": {"enabled": ("choice", (True, False)), "relative_modulus": ("nonneg",),
+                     "time_constant_s": ("pos",)},
     "solver": {"rtol_force": ("pos",), "max_iter": ("int", 1, 10000), "max_substeps": ("int", 1, 1024),
                "dt_s": ("nonneg",)},
 }
@@ -318,9 +326,11 @@ def load_membrane(robot: str | Path = "membrane", overrides: dict | None = None)
     opts = SolverOptions(rtol_force=float(sol["rtol_force"]), max_iter=int(sol["max_iter"]),
                          max_substeps=int(sol["max_substeps"]), dt=float(sol["dt_s"]))
     lim = cfg["limits"]
+    ve = cfg["viscoelastic"]
     return MembraneModel(cfg, layout, shell, n_sheet, grid, sf, L, depth, lim["burst_pressure_kPa"] * kpa,
                          lim["min_pressure_kPa"] * kpa, rest_vol, np.array(centers), opts, sf[face], w,
-                         tuple(ch_nodes), tuple(ch_faces), tuple(ch_part))
+                         tuple(ch_nodes), tuple(ch_faces), tuple(ch_part),
+                         float(ve["relative_modulus"]) if ve["enabled"] else 0.0, float(ve["time_constant_s"]))
 
 
 # ----------------------------------------------------------------------------- simulation
@@ -357,7 +367,17 @@ def step(model: MembraneModel, state: MembraneState, inputs: MembraneInputs,
     prescribed volume needs a pressure outside them. Check ``converged`` before using the state.
     """
     si = _check(model, inputs)
-    res = shell_step(model.shell, state, si, model.options, cache)
+    visc = ref = None
+    if model.visc_modulus > 0:
+        # standard linear solid: the Maxwell branch's reference relaxes towards the previous
+        # equilibrium over dt (exact for a constant shape), then stays fixed during the solve
+        ref = state.x if state.x_visc is None else state.x_visc
+        if inputs.dt > 0:
+            ref = state.x + np.exp(-float(inputs.dt) / model.visc_tau) * (ref - state.x)
+        visc = viscous_branch(model.shell, ref, model.visc_modulus)
+    res = shell_step(model.shell, state, si, model.options, cache, visc)
+    if ref is not None:
+        res = res._replace(state=res.state._replace(x_visc=ref))
     if res.converged and si.volumes is not None:
         vc = np.isfinite(si.volumes)
         p = res.state.pressures[vc]

@@ -64,6 +64,7 @@ __all__ = [
     "shell_rest_state",
     "shell_step",
     "solve_static",
+    "viscous_branch",
     "shell_energy",
     "cavity_volumes",
     "cavity_volume_grads",
@@ -194,12 +195,15 @@ class ShellState(NamedTuple):
     v : (N, 3) float64, m/s, node velocities (zero in quasi-static use)
     pressures : (K,) float64, Pa, cavity gauge pressures (the multipliers for volume control)
     volumes : (K,) float64, m^3, cavity volumes at ``x``
+    x_visc : (N, 3) float64, metres, or None: reference configuration of the viscoelastic
+        (Maxwell) branch, see :func:`viscous_branch` (None = no viscoelasticity)
     """
 
     x: np.ndarray
     v: np.ndarray
     pressures: np.ndarray
     volumes: np.ndarray
+    x_visc: np.ndarray | None = None
 
 
 class ShellInputs(NamedTuple):
@@ -636,18 +640,24 @@ def shell_energy(
     inertia: tuple[np.ndarray, float] | None = None,
     order: int = 2,
     bending_gauss_newton: bool = False,
+    viscous: "ShellModel | None" = None,
 ) -> EnergyTerms:
     """Total potential ``Psi(x) = E_mem + E_bend - sum_k p_k V_k - f . x - m g . x (+ contact, inertia)``.
 
     x : (N, 3) float64, metres; pressures : (K,) Pa; forces : (N, 3) N or None;
     inertia : (x_pred (N, 3) m, h s) for implicit Euler, or None.
     ``order`` 0 energy only (grad/hess zero/None), 1 + gradient, 2 + sparse Hessian (free DOFs);
-    ``bending_gauss_newton`` selects the cheaper bending Hessian (see :func:`bending_energy`).
+    ``bending_gauss_newton`` selects the cheaper bending Hessian (see :func:`bending_energy`);
+    ``viscous`` : the Maxwell branch of a viscoelastic sheet (:func:`viscous_branch`), whose
+    membrane energy is added, or None.
     """
     n = model.n_nodes
     p = np.asarray(pressures, dtype=np.float64).reshape(model.n_cavities)
     em, gm, hm = membrane_energy(model, x, order)
     energy = float(em.sum())
+    if viscous is not None:
+        ev, gv, hv = membrane_energy(viscous, x, order)
+        energy += float(ev.sum())
     use_b = model.bending_scale > 0 and len(model.hinges) > 0
     if use_b:
         eb, gb, hb = bending_energy(model, x, order, bending_gauss_newton)
@@ -674,6 +684,8 @@ def shell_energy(
         return EnergyTerms(energy, np.zeros_like(x), None, vols, np.zeros((model.n_cavities,) + x.shape))
     pat = model._pattern
     grad = np.bincount(pat.tri_dofs, weights=gm.ravel(), minlength=3 * n)
+    if viscous is not None:
+        grad += np.bincount(pat.tri_dofs, weights=gv.ravel(), minlength=3 * n)
     if use_b:
         grad += np.bincount(pat.hinge_dofs, weights=gb.ravel(), minlength=3 * n)
     grad = grad.reshape(n, 3)
@@ -686,7 +698,7 @@ def shell_energy(
         grad -= np.einsum("n,pn,pi->ni", ka, pen, model.contact_normals)
     hess = None
     if order >= 2:
-        vals = [hm.reshape(-1)]
+        vals = [(hm if viscous is None else hm + hv).reshape(-1)]
         if use_b:
             vals.append(hb.reshape(-1))
         for k, f in enumerate(model.cavities):
@@ -756,7 +768,7 @@ class SolverCache:
 
 def _newton(model: ShellModel, x0: np.ndarray, p0: np.ndarray, vtarget: np.ndarray,
             forces: np.ndarray | None, inertia, opts: SolverOptions,
-            cache: SolverCache | None = None) -> _Attempt:
+            cache: SolverCache | None = None, viscous: "ShellModel | None" = None) -> _Attempt:
     """Newton from ``x0`` for prescribed pressures (where ``vtarget`` is NaN) / volumes.
 
     Pressure control minimises the total potential (Armijo backtracking on the energy);
@@ -783,7 +795,8 @@ def _newton(model: ShellModel, x0: np.ndarray, p0: np.ndarray, vtarget: np.ndarr
     res = np.inf
 
     def energy(xt, pt, order):
-        return shell_energy(model, xt, pt, forces=forces, inertia=inertia, order=order, bending_gauss_newton=gn)
+        return shell_energy(model, xt, pt, forces=forces, inertia=inertia, order=order, bending_gauss_newton=gn,
+                            viscous=viscous)
 
     def merit_of(tt):
         if nvc == 0:
@@ -909,7 +922,8 @@ def _check_inputs(model: ShellModel, inputs: ShellInputs) -> tuple[np.ndarray, n
 
 
 def shell_step(model: ShellModel, state: ShellState, inputs: ShellInputs,
-               options: SolverOptions = SolverOptions(), cache: SolverCache | None = None) -> ShellStepResult:
+               options: SolverOptions = SolverOptions(), cache: SolverCache | None = None,
+               viscous: "ShellModel | None" = None) -> ShellStepResult:
     """Advance to equilibrium under ``inputs`` (quasi-static), or one implicit-Euler step (``options.dt``).
 
     Warm-starts from ``state``. On failure the increment from the state's pressures / volumes /
@@ -950,7 +964,7 @@ def shell_step(model: ShellModel, state: ShellState, inputs: ShellInputs,
                 inertia = (x_pred, h)
             else:
                 x_guess = x
-            att = _newton(model, x_guess, pp, v_tgt, inputs.forces, inertia, options, cache)
+            att = _newton(model, x_guess, pp, v_tgt, inputs.forces, inertia, options, cache, viscous)
             total_it += att.iterations
             last = att
             if not att.converged:
@@ -979,3 +993,20 @@ def solve_static(model: ShellModel, inputs: ShellInputs, state: ShellState | Non
     """Quasi-static equilibrium under ``inputs``, warm-started from ``state`` (default: rest)."""
     st = shell_rest_state(model) if state is None else state
     return shell_step(model, st, inputs, dataclasses.replace(options, dt=0.0))
+
+
+def viscous_branch(model: ShellModel, x_ref: np.ndarray, relative_modulus: float) -> ShellModel:
+    """The Maxwell branch of a viscoelastic (standard linear solid) sheet as a shell model.
+
+    Its membrane energy is the sheet's Yeoh law scaled by ``relative_modulus`` (g), measured
+    from the branch's own reference configuration ``x_ref`` (N, 3) m (same incompressible
+    volume per triangle). With ``x_ref`` the current shape the branch is stress free; held
+    fixed during a solve it stiffens the sheet's response to a sudden load by 1 + g; relaxed
+    towards the deformed shape between solves (``x_ref += (1 - exp(-dt / tau)) (x - x_ref)``)
+    it lets the sheet creep to the elastic equilibrium, which gives rate-dependent hysteresis.
+    """
+    dm_inv, area = _rest_frames(np.asarray(x_ref, dtype=np.float64), model.triangles)
+    g = float(relative_modulus)
+    mat = Yeoh(g * model.material.c10, g * model.material.c20, g * model.material.c30)
+    vol = model.area0 * model.thickness
+    return dataclasses.replace(model, material=mat, dm_inv=dm_inv, area0=area, thickness=vol / area)
