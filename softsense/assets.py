@@ -20,7 +20,7 @@ import numpy as np
 
 from softsense.errors import ConfigError
 
-__all__ = ["assets_dir", "robot_path", "load_robot_toml", "MarkerLayout", "marker_layout", "ROBOTS"]
+__all__ = ["assets_dir", "asset_path", "robot_path", "load_robot_toml", "MarkerLayout", "marker_layout", "ROBOTS"]
 
 ROBOTS = ("joint", "membrane")
 
@@ -33,18 +33,26 @@ def assets_dir() -> Path:
     return Path(__file__).resolve().parents[1] / "assets"
 
 
-def robot_path(robot: str | Path) -> Path:
-    """Path of a robot's TOML file, from a name (``joint``) or a path."""
-    p = Path(robot)
+def asset_path(name: str | Path, folder: str, what: str) -> Path:
+    """Path of an asset TOML from a name (``joint``: ``assets/<folder>/joint.toml``) or a path.
+
+    ``what`` names the kind in error messages (``"robot"``, ``"sensor layout"``).
+    """
+    p = Path(name)
     if p.suffix == ".toml" or p.exists():
         if not p.is_file():
-            raise ConfigError(f"robot file {p} does not exist")
+            raise ConfigError(f"{what} file {p} does not exist")
         return p
-    cand = assets_dir() / "robots" / f"{robot}.toml"
+    cand = assets_dir() / folder / f"{name}.toml"
     if not cand.is_file():
-        known = sorted(q.stem for q in (assets_dir() / "robots").glob("*.toml"))
-        raise ConfigError(f"unknown robot {robot!r}; known robots: {known}")
+        known = sorted(q.stem for q in (assets_dir() / folder).glob("*.toml"))
+        raise ConfigError(f"unknown {what} {name!r}; known: {known}")
     return cand
+
+
+def robot_path(robot: str | Path) -> Path:
+    """Path of a robot's TOML file, from a name (``joint``) or a path."""
+    return asset_path(robot, "robots", "robot")
 
 
 def load_robot_toml(robot: str | Path) -> dict[str, Any]:

@@ -21,7 +21,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from softsense.assets import assets_dir
+from softsense.assets import asset_path
 from softsense.errors import ConfigError
 from softsense.optics.ldr import LdrModel
 from softsense.optics.transport import LedArray, ReceiverArray, SurfaceModel
@@ -126,16 +126,7 @@ def channel_names(n: int = 12) -> tuple[str, ...]:
 
 def layout_path(robot: str | Path) -> Path:
     """Path of a layout TOML from a robot name (``joint``) or a path."""
-    p = Path(robot)
-    if p.suffix == ".toml" or p.exists():
-        if not p.is_file():
-            raise ConfigError(f"layout file {p} does not exist")
-        return p
-    cand = assets_dir() / "layouts" / f"{robot}.toml"
-    if not cand.is_file():
-        known = sorted(q.stem for q in (assets_dir() / "layouts").glob("*.toml"))
-        raise ConfigError(f"unknown sensor layout {robot!r}; known layouts: {known}")
-    return cand
+    return asset_path(robot, "layouts", "sensor layout")
 
 
 def _unit3(v, where: str) -> tuple[float, float, float]:
