@@ -7,7 +7,11 @@ Measures, for the default membrane mesh and for a 41 x 41-node sheet (20 cells p
 * where the time goes at a typical state (one Hessian assembly, one factorisation, one
   gradient evaluation);
 * solving at a lower rate and interpolating node positions in time (cubic): the marker error
-  against the 100 Hz solution.
+  against the 100 Hz solution;
+* default mesh only: the cost of one ``shell_energy`` evaluation per order (0 energy, 1 +
+  gradient, 2 + sparse Hessian) for the numba and numpy backends, the numba first-call
+  (compile or cache load) time, Newton solve times with either backend, and the SuperLU
+  column ordering (MMD_AT_PLUS_A, used, vs COLAMD): factorisation and solve times, fill.
 
 Usage: python bench/shell_speed.py [--frames 100] [--quick]
 """
@@ -15,11 +19,13 @@ Usage: python bench/shell_speed.py [--frames 100] [--quick]
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import platform
 import time
 
 import numpy as np
+import scipy.sparse.linalg as spla
 from scipy.interpolate import CubicSpline
 
 from softsense.sim.membrane import MembraneInputs, load_membrane, membrane_marker_positions, membrane_rest_state, step
@@ -61,7 +67,47 @@ def run_sequence(model, P, cache):
     return dt, float(np.mean(its)), np.array(xs)
 
 
-def measure(cells: int, n_frames: int) -> dict:
+def energy_costs(model, x, p, k=30) -> dict:
+    """Seconds per shell_energy call (best of k) at state (x, p), per order and backend."""
+    out = {}
+    for order in (0, 1, 2):
+        row = {be: best_of(lambda o=order, b=be: shell_energy(model.shell, x, p, order=o, backend=b), k)
+               for be in ("numpy", "numba")}
+        row["speedup"] = row["numpy"] / row["numba"]
+        out[f"order{order}_s"] = row
+    return out
+
+
+def newton_costs(model, P, n_frames: int) -> dict:
+    """Newton solves with each energy backend: a cold solve and warm cached 100 Hz frames."""
+    out = {}
+    rest = membrane_rest_state(model)
+    for be in ("numpy", "numba"):
+        opts = dataclasses.replace(model.options, energy_backend=be)
+        si = MembraneInputs(np.array([20e3, 0, 0, 0]))
+        m_be = dataclasses.replace(model, options=opts)
+        cold = best_of(lambda mb=m_be, s=si: step(mb, rest, s), 3)
+        dt, it, _ = run_sequence(m_be, P[:n_frames], SolverCache())
+        out[be] = {"cold_solve_s": cold, "warm_s_per_frame": dt, "warm_iterations_per_frame": it,
+                   "real_time_factor_100Hz": (1 / RATE) / dt}
+    out["speedup_warm"] = out["numpy"]["warm_s_per_frame"] / out["numba"]["warm_s_per_frame"]
+    return out
+
+
+def ordering_costs(H) -> dict:
+    """SuperLU column orderings on a typical free-DOF Hessian: factor / solve seconds, fill."""
+    A = H.tocsc()
+    b = np.ones(A.shape[0])
+    out = {}
+    for spec in ("MMD_AT_PLUS_A", "COLAMD"):
+        opts = {"SymmetricMode": True} if spec == "MMD_AT_PLUS_A" else {}
+        lu = spla.splu(A, permc_spec=spec, options=opts)
+        out[spec] = {"factor_s": best_of(lambda sp_=spec, o=opts: spla.splu(A, permc_spec=sp_, options=o), 9),
+                     "solve_s": best_of(lambda f=lu: f.solve(b), 30), "fill_nnz": int(lu.L.nnz + lu.U.nnz)}
+    return out
+
+
+def measure(cells: int, n_frames: int, details: bool = False) -> dict:
     model = load_membrane(overrides={"mesh": {"cells_per_module": cells}})
     nx = len(model.grid)
     out = {"cells_per_module": cells, "sheet_nodes": f"{nx}x{nx}", "free_dofs": int(model.shell.free.sum())}
@@ -82,6 +128,10 @@ def measure(cells: int, n_frames: int) -> dict:
     }
     H = shell_energy(model.shell, x, p).hess
     out["breakdown_s"]["factorisation_superlu"] = best_of(lambda: _factor(H))
+    if details:
+        out["shell_energy_per_call"] = energy_costs(model, x, p)
+        out["newton_backends"] = newton_costs(model, P, min(n_frames, 40))
+        out["superlu_ordering"] = ordering_costs(H)
     # lower solve rates + cubic interpolation of node positions in time
     mk = np.array([membrane_marker_positions(model, rest._replace(x=xi)) for xi in xs])
     interp = {}
@@ -124,12 +174,17 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="short sequences")
     a = ap.parse_args()
     n = 20 if a.quick else a.frames
-    default = load_membrane().config["mesh"]["cells_per_module"]
+    m0 = load_membrane()
+    default = m0.config["mesh"]["cells_per_module"]
+    t0 = time.perf_counter()  # first numba evaluation in this process: compile (first run) or cache load
+    shell_energy(m0.shell, m0.shell.rest, np.zeros(m0.shell.n_cavities), order=2, backend="numba")
+    first_call = time.perf_counter() - t0
     res = {
         "bench": "shell_speed",
         "machine": platform.processor() or platform.machine(),
         "trajectory": "4 modules, 0-25 kPa raised cosines, periods 1.5-4 s, 100 Hz",
-        "default_mesh": measure(default, n),
+        "numba_first_call_s": first_call,
+        "default_mesh": measure(default, n, details=True),
         "mesh_41x41": measure(20, max(n // 3, 10)),
     }
     print(json.dumps(res, indent=2))

@@ -34,6 +34,13 @@ or the factorisation fails, and substepping of the load increment on failure. No
 is always reported in the result (``converged = False``) and the state then returned is the
 last iterate: callers must not write it as data.
 
+Backends: the element loops of :func:`shell_energy` run either in numba kernels
+(``softsense.sim._shell_kernels``, compiled and cached on first use; the default when numba is
+importable and SOFTSENSE_NO_NUMBA is not set; about 10x faster) or in the vectorised numpy
+functions of this module (:func:`membrane_energy`, :func:`bending_energy`, ...), which are the
+reference the kernels are tested against. Both give the same energy, gradient and Hessian to
+rounding; ``shell_energy(..., backend=...)`` and ``SolverOptions.energy_backend`` select one.
+
 Units: SI throughout (m, Pa, N, kg, s).
 """
 
@@ -41,6 +48,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import os
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
@@ -74,6 +82,8 @@ __all__ = [
 ]
 
 log = logging.getLogger(__name__)
+
+BACKENDS = ("auto", "numba", "numpy")  # energy backends, see shell_energy
 
 
 # ----------------------------------------------------------------------------- material
@@ -186,6 +196,12 @@ class _Pattern(NamedTuple):
     cav_dofs: tuple  # per cavity: (F_k * 9,) DOF index of each face-vertex component
     tri_dofs: np.ndarray  # (T * 9,)
     hinge_dofs: np.ndarray  # (H * 12,)
+    # for the numba kernels (softsense.sim._shell_kernels)
+    cav_faces: np.ndarray  # (sum F_k, 3) int64, all cavities' faces; cavity k = rows cav_face_off[k]:[k + 1]
+    cav_face_off: np.ndarray  # (K + 1,) int64
+    cav_active_rows: np.ndarray  # (sum A_k,) int64 rows of cav_faces of the active faces, cavity by cavity
+    cav_active_off: np.ndarray  # (K + 1,) int64
+    sections: tuple  # first entry in `slot` of (membrane, bending, cavities, contact, diagonal) blocks
 
 
 class ShellState(NamedTuple):
@@ -235,6 +251,8 @@ class SolverOptions:
         slightly slower when hinges are far from their rest angles)
     chord_contraction : a reused factorisation (chord step) is kept while each step reduces the
         residual at least by this factor (0 < c < 1; 0.5 is a good trade at 100 Hz frame rates)
+    energy_backend : ``"auto"``, ``"numba"`` or ``"numpy"``: where the energies, gradients and
+        Hessians are evaluated (see :func:`shell_energy`; results agree to rounding)
     """
 
     rtol_force: float = 1e-6
@@ -244,6 +262,7 @@ class SolverOptions:
     dt: float = 0.0
     bending_hessian: str = "exact"
     chord_contraction: float = 0.5
+    energy_backend: str = "auto"
 
     def __post_init__(self) -> None:
         if not (self.rtol_force > 0 and self.rtol_volume > 0):
@@ -254,6 +273,8 @@ class SolverOptions:
             raise ConfigError("dt must be >= 0")
         if not 0 < self.chord_contraction < 1:
             raise ConfigError("chord_contraction must be in (0, 1)")
+        if self.energy_backend not in BACKENDS:
+            raise ConfigError(f"energy_backend must be one of {list(BACKENDS)}, got {self.energy_backend!r}")
         if self.bending_hessian not in ("exact", "gauss_newton"):
             raise ConfigError(f"bending_hessian must be 'exact' or 'gauss_newton', got {self.bending_hessian!r}")
 
@@ -450,9 +471,24 @@ def _build_pattern(model: ShellModel) -> _Pattern:
     diag_slot = np.searchsorted(uniq, dkey)
     slot_all = np.full(len(r), len(uniq), np.int64)
     slot_all[keep] = slot
+    # where each group of blocks starts in the entry order (see _assemble / _shell_kernels)
+    sizes = [b.shape[0] * b.shape[1] ** 2 * 9 for b in blocks]
+    starts = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+    use_b = model.bending_scale > 0 and len(model.hinges) > 0
+    i_cav = 2 if use_b else 1
+    nk = model.n_cavities
+    sections = (0, int(starts[1]) if use_b else -1, int(starts[i_cav]),
+                int(starts[i_cav + nk]) if len(model.contact_normals) else -1, int(starts[-1]))
+    nfaces = [len(c) for c in model.cavities]
+    face_off = np.concatenate([[0], np.cumsum(nfaces)]).astype(np.int64)
+    cav_faces = (np.concatenate(model.cavities) if nk else np.zeros((0, 3))).astype(np.int64).reshape(-1, 3)
+    act_rows = (np.concatenate([a + o for a, o in zip(cav_active, face_off[:-1])]) if nk
+                else np.zeros(0)).astype(np.int64)
+    act_off = np.concatenate([[0], np.cumsum([len(a) for a in cav_active])]).astype(np.int64)
     return _Pattern(slot_all, indptr, uc.astype(np.int64), len(uniq), nf, diag_slot, fidx, cav_active,
                     tuple(_elem_dofs(c).ravel() for c in model.cavities), _elem_dofs(model.triangles).ravel(),
-                    _elem_dofs(model.hinges).ravel())
+                    _elem_dofs(model.hinges).ravel(), np.ascontiguousarray(cav_faces), face_off, act_rows, act_off,
+                    sections)
 
 
 def shell_rest_state(model: ShellModel) -> ShellState:
@@ -641,6 +677,7 @@ def shell_energy(
     order: int = 2,
     bending_gauss_newton: bool = False,
     viscous: "ShellModel | None" = None,
+    backend: str = "auto",
 ) -> EnergyTerms:
     """Total potential ``Psi(x) = E_mem + E_bend - sum_k p_k V_k - f . x - m g . x (+ contact, inertia)``.
 
@@ -650,7 +687,16 @@ def shell_energy(
     ``bending_gauss_newton`` selects the cheaper bending Hessian (see :func:`bending_energy`);
     ``viscous`` : the Maxwell branch of a viscoelastic sheet (:func:`viscous_branch`), whose
     membrane energy is added, or None.
+    ``backend`` : ``"numba"`` (the compiled element kernels of ``softsense.sim._shell_kernels``,
+    compiled and cached on first use; ConfigError without numba), ``"numpy"`` (the vectorised
+    reference functions of this module) or ``"auto"`` (numba when importable and the environment
+    variable SOFTSENSE_NO_NUMBA is not set). Both agree to rounding (~1e-13 relative). The
+    kernels implement the :class:`Yeoh` law only: a model (or viscous branch) whose material is
+    another class is evaluated by the numpy path whatever ``backend`` says.
     """
+    kn = _energy_backend(backend)
+    if kn is not None and type(model.material) is Yeoh and (viscous is None or type(viscous.material) is Yeoh):
+        return _shell_energy_numba(kn, model, x, pressures, forces, inertia, order, bending_gauss_newton, viscous)
     n = model.n_nodes
     p = np.asarray(pressures, dtype=np.float64).reshape(model.n_cavities)
     em, gm, hm = membrane_energy(model, x, order)
@@ -718,7 +764,100 @@ def shell_energy(
 def _assemble(model: ShellModel, vals: np.ndarray) -> sp.csr_matrix:
     pat = model._pattern
     data = np.bincount(pat.slot, weights=vals, minlength=pat.nnz + 1)[: pat.nnz]
+    return _csr(pat, data)
+
+
+def _csr(pat: _Pattern, data: np.ndarray) -> sp.csr_matrix:
+    """The free-DOF Hessian from its CSR data (nnz,) on the precomputed pattern."""
     return sp.csr_matrix((data, pat.indices, pat.indptr), shape=(pat.n_free, pat.n_free))
+
+
+# ----------------------------------------------------------------------------- numba backend
+
+_KERNELS: dict = {}
+
+
+def _kernel_module():
+    """softsense.sim._shell_kernels (numba-compiled on first use, cached on disk), or None without numba."""
+    if "mod" not in _KERNELS:
+        try:
+            from softsense.sim import _shell_kernels as mod
+        except ImportError as exc:
+            log.info("numba unavailable (%s): shell_energy uses the numpy path", exc)
+            mod = None
+        _KERNELS["mod"] = mod
+    return _KERNELS["mod"]
+
+
+def _energy_backend(backend: str):
+    """The kernel module for ``backend`` (see :func:`shell_energy`), or None for the numpy path."""
+    if backend == "numpy":
+        return None
+    if backend == "auto":
+        return None if os.environ.get("SOFTSENSE_NO_NUMBA") else _kernel_module()
+    if backend == "numba":
+        kn = _kernel_module()
+        if kn is None:
+            raise ConfigError("backend='numba' needs numba (pip install numba)")
+        return kn
+    raise ConfigError(f"unknown shell energy backend {backend!r}; known: {list(BACKENDS)}")
+
+
+_NO_ROWS = np.zeros((0, 3))
+
+
+def _shell_energy_numba(kn, model: ShellModel, x: np.ndarray, pressures: np.ndarray, forces, inertia, order: int,
+                        gauss_newton: bool, viscous: "ShellModel | None") -> EnergyTerms:
+    """:func:`shell_energy` with the numba kernels (same terms; Hessian entries added in the
+    ``_assemble`` order straight into the CSR data, see softsense.sim._shell_kernels)."""
+    c = np.ascontiguousarray  # no-op for the model's own arrays; keeps one compiled signature
+    pat = model._pattern
+    n = model.n_nodes
+    nk = model.n_cavities
+    x = c(x, dtype=np.float64)
+    if x.shape != (n, 3):
+        raise ConfigError(f"x must be ({n}, 3), got {x.shape}")
+    p = c(pressures, dtype=np.float64).reshape(nk)
+    order = int(order)
+    g = np.zeros(3 * n)
+    data = np.zeros(pat.nnz + 1 if order >= 2 else 1)  # + the dump slot of fixed-DOF entries
+    slot = pat.slot
+    sec = pat.sections
+    if viscous is None:
+        dmi = c(model.dm_inv)[None]
+        vol = (model.area0 * model.thickness)[None]
+        mats = (model.material,)
+    else:
+        dmi = np.stack([model.dm_inv, viscous.dm_inv])
+        vol = np.stack([model.area0 * model.thickness, viscous.area0 * viscous.thickness])
+        mats = (model.material, viscous.material)
+    coef = np.array([[mt.c10, mt.c20, mt.c30] for mt in mats], dtype=np.float64)
+    energy = kn.membrane_kernel(x, c(model.triangles), dmi, vol, coef, order, g, data, slot, sec[0])
+    if sec[1] >= 0:
+        energy += kn.bending_kernel(x, c(model.hinges), c(model.hinge_k), c(model.theta0), order, bool(gauss_newton),
+                                    g, data, slot, sec[1])
+    vols = np.zeros(nk)
+    vg = np.zeros((nk, n, 3))
+    energy += kn.cavity_kernel(x, pat.cav_faces, pat.cav_face_off, pat.cav_active_rows, pat.cav_active_off, p,
+                               order, g, vols, vg, data, slot, sec[2])
+    has_f = forces is not None
+    fr = _NO_ROWS
+    if has_f:
+        fr = c(forces, dtype=np.float64)
+        if fr.shape != (n, 3):
+            raise ConfigError(f"forces must be ({n}, 3), got {fr.shape}")
+    xp, inv_h2 = _NO_ROWS, 0.0
+    if inertia is not None:
+        xp = c(inertia[0], dtype=np.float64)
+        if xp.shape != (n, 3):
+            raise ConfigError(f"inertia x_pred must be ({n}, 3), got {xp.shape}")
+        inv_h2 = 1.0 / float(inertia[1]) ** 2
+    ka = model.contact_stiffness * model.node_area if len(model.contact_normals) else model.node_area
+    energy += kn.extra_kernel(x, c(model.mass), c(model.gravity), fr, has_f, xp, inv_h2, inertia is not None,
+                              c(model.contact_points), c(model.contact_normals), c(ka), order, g, data, slot, sec[3],
+                              sec[4])
+    hess = _csr(pat, data[: pat.nnz]) if order >= 2 else None
+    return EnergyTerms(float(energy), g.reshape(n, 3), hess, vols, vg)
 
 
 # ----------------------------------------------------------------------------- solver
@@ -730,6 +869,7 @@ class _Attempt(NamedTuple):
     converged: bool
     iterations: int
     residual: float
+    volumes: np.ndarray | None = None  # (K,) m^3 at x (None: not evaluated)
 
 
 def _factor(A: sp.spmatrix):
@@ -796,7 +936,7 @@ def _newton(model: ShellModel, x0: np.ndarray, p0: np.ndarray, vtarget: np.ndarr
 
     def energy(xt, pt, order):
         return shell_energy(model, xt, pt, forces=forces, inertia=inertia, order=order, bending_gauss_newton=gn,
-                            viscous=viscous)
+                            viscous=viscous, backend=opts.energy_backend)
 
     def merit_of(tt):
         if nvc == 0:
@@ -824,7 +964,7 @@ def _newton(model: ShellModel, x0: np.ndarray, p0: np.ndarray, vtarget: np.ndarr
         res = float(np.max(np.abs(g))) if g.size else 0.0
         verr = t.volumes[vc] - vtarget[vc]
         if res <= tol_f and np.all(np.abs(verr) <= tol_v):
-            return _Attempt(x, p, True, it - 1, res)
+            return _Attempt(x, p, True, it - 1, res, t.volumes)
         log.debug("it %d res %.3e E %.6e lu %s shift %.1e", it, res, t.energy, lu is not None, shift)
         if res > opts.chord_contraction * res_prev:
             lu = None  # the old factorisation no longer contracts fast enough
@@ -900,7 +1040,7 @@ def _newton(model: ShellModel, x0: np.ndarray, p0: np.ndarray, vtarget: np.ndarr
     res = float(np.max(np.abs(g))) if g.size else 0.0
     verr = t.volumes[vc] - vtarget[vc]
     conv = bool(np.isfinite(res) and res <= tol_f and np.all(np.abs(verr) <= tol_v))
-    return _Attempt(x, p, conv, opts.max_iter, res)
+    return _Attempt(x, p, conv, opts.max_iter, res, t.volumes)
 
 
 def _check_inputs(model: ShellModel, inputs: ShellInputs) -> tuple[np.ndarray, np.ndarray]:
@@ -977,7 +1117,7 @@ def shell_step(model: ShellModel, state: ShellState, inputs: ShellInputs,
             x, p = att.x, att.p
         if ok:
             v_new = vel if dyn else np.zeros_like(x)
-            st = ShellState(x, v_new, p, cavity_volumes(model, x))
+            st = ShellState(x, v_new, p, cavity_volumes(model, x) if last.volumes is None else last.volumes)
             return ShellStepResult(st, True, total_it, last.residual, n_sub)
         n_sub *= 2
         log.debug("shell_step: retrying with %d substeps", n_sub)

@@ -196,3 +196,128 @@ def test_contact_penalty_gradient_hessian_fd():
     with pytest.raises(ConfigError):
         make_shell_model(v, f, thickness=1e-3, material=Yeoh(1e5), contact_planes=[((0, 0, 0), (0, 0, 0))],
                          contact_stiffness=1.0)
+
+
+# ----------------------------------------------------------------------------- numba backend parity
+
+
+def _parity(model, x, p, rtol=1e-10, **kw):
+    """shell_energy with the numba kernels against the numpy reference, orders 0, 1, 2."""
+    for order in (0, 1, 2):
+        a = shell_energy(model, x, p, order=order, backend="numba", **kw)
+        b = shell_energy(model, x, p, order=order, backend="numpy", **kw)
+        assert np.isfinite(b.energy)
+        assert a.energy == pytest.approx(b.energy, rel=rtol, abs=1e-14)
+        np.testing.assert_allclose(a.volumes, b.volumes, rtol=rtol, atol=0)
+        gs = max(np.abs(b.grad).max(), 1e-300)
+        np.testing.assert_allclose(a.grad, b.grad, rtol=0, atol=rtol * gs)
+        vs = max(np.abs(b.vol_grads).max(), 1e-300) if b.vol_grads.size else 1.0
+        np.testing.assert_allclose(a.vol_grads, b.vol_grads, rtol=0, atol=rtol * vs)
+        if order < 2:
+            assert a.hess is None and b.hess is None
+            continue
+        assert a.hess.shape == b.hess.shape
+        np.testing.assert_array_equal(a.hess.indptr, b.hess.indptr)
+        np.testing.assert_array_equal(a.hess.indices, b.hess.indices)
+        hs = np.abs(b.hess.data).max()
+        np.testing.assert_allclose(a.hess.data, b.hess.data, rtol=0, atol=rtol * hs)
+        assert abs(a.hess - a.hess.T).max() == 0.0  # the kernels' blocks are exactly symmetric
+
+
+@pytest.fixture(scope="module")
+def membrane_model():
+    from softsense.sim.membrane import load_membrane
+
+    return load_membrane().shell
+
+
+def _membrane_state(m, seed, depth=0.025):
+    """A random deformed membrane state: inflated sheet, noise on the free DOFs, some sheet nodes
+    below the floor plane (contact active), others above."""
+    rng = np.random.default_rng(seed)
+    x = m.rest.copy()
+    free = ~m.fixed
+    sheet = np.any(free, axis=1)
+    r = np.linalg.norm(m.rest[:, :2], axis=1)
+    bump = 0.012 * np.cos(np.pi * r / 0.14) ** 2 * (r < 0.07)
+    x[:, 2] += np.where(sheet, bump * np.sign(m.rest[:, 0] + 1e-9), 0.0)
+    x[free] += rng.normal(scale=4e-4, size=free.sum())
+    low = sheet & (np.abs(m.rest[:, 0] + 0.035) < 0.012) & (np.abs(m.rest[:, 1] + 0.035) < 0.012)
+    x[low, 2] = np.where(free[low, 2], -depth - rng.uniform(1e-5, 2e-4, low.sum()), x[low, 2])
+    return x
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_numba_matches_numpy_membrane_model(membrane_model, seed):
+    pytest.importorskip("numba")
+    from softsense.sim.shell import viscous_branch
+
+    m = membrane_model
+    x = _membrane_state(m, seed)
+    gap = x[:, 2] + 0.025
+    assert (gap[~m.fixed[:, 2]] < 0).sum() >= 3  # contact active at some free nodes
+    rng = np.random.default_rng(10 + seed)
+    p = rng.uniform(-15e3, 30e3, size=m.n_cavities)
+    _parity(m, x, p)
+    _parity(m, x, p, bending_gauss_newton=True)
+    # external forces, implicit-Euler inertia and the viscous (Maxwell) branch together
+    f_ext = rng.normal(scale=1e-3, size=x.shape)
+    x_pred = x + rng.normal(scale=1e-4, size=x.shape)
+    visc = viscous_branch(m, x + rng.normal(scale=2e-4, size=x.shape) * ~m.fixed, 0.3)
+    _parity(m, x, p, forces=f_ext, inertia=(x_pred, 1e-2), viscous=visc)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_numba_matches_numpy_closed_mesh(seed):
+    pytest.importorskip("numba")
+    from softsense.sim.shell import viscous_branch
+
+    v, f = icosphere_mesh(0.03, 1)
+    fixed = np.zeros((len(v), 3), bool)
+    fixed[np.argmax(v[:, 2])] = True  # some fixed DOFs (dump-slot entries)
+    fixed[np.argmin(v[:, 2]), :2] = True
+    half = f[np.all(v[f][:, :, 0] >= 0, axis=1)]  # a second cavity sharing the nodes (any face set works here)
+    m = make_shell_model(v, f, thickness=1e-3, material=Yeoh(1e5, 1e4, 1e3), cavities=[f, half], density=1100.0,
+                         gravity=(0.0, -3.0, -9.81), bending_scale=30.0, fixed=fixed, prestretch=1.05,
+                         contact_planes=[((0.0, 0.0, -0.02), (0.1, 0.0, 1.0)), ((0.0, 0.025, 0.0), (0.0, -1.0, 0.0))],
+                         contact_stiffness=2e8)
+    x = _state(m, seed)
+    x[m.fixed] = m.rest[m.fixed]
+    rng = np.random.default_rng(seed)
+    p = np.array([2500.0, -700.0])
+    _parity(m, x, p)
+    _parity(m, x, p, bending_gauss_newton=True, forces=rng.normal(size=x.shape))
+    visc = viscous_branch(m, x + rng.normal(scale=3e-4, size=x.shape), 0.5)
+    _parity(m, x, p, inertia=(x + rng.normal(scale=1e-4, size=x.shape), 2e-3), viscous=visc)
+    # no cavities, no bending, no contact
+    m0 = make_shell_model(v, f, thickness=1e-3, material=Yeoh(1e5), bending_scale=0.0)
+    _parity(m0, x, np.zeros(0))
+
+
+def test_numba_collapsed_triangle_has_infinite_energy():
+    pytest.importorskip("numba")
+    v, f = grid_mesh(np.linspace(0, 0.02, 3), np.linspace(0, 0.02, 3), "right")
+    m = make_shell_model(v, f, thickness=1e-3, material=Yeoh(1e5))
+    x = v.copy()
+    x[f[0, 1]] = x[f[0, 0]]  # a zero-length edge: det C = 0 (no error, like numpy)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for be in ("numba", "numpy"):
+            assert shell_energy(m, x, np.zeros(0), order=2, backend=be).energy == np.inf
+
+
+def test_other_material_classes_use_the_numpy_path():
+    pytest.importorskip("numba")
+
+    class SoftenedYeoh(Yeoh):
+        def derivatives(self, i1):
+            w, w1, w2 = super().derivatives(i1)
+            return 0.9 * w, 0.9 * w1, 0.9 * w2
+
+    m = _sphere_model(material=SoftenedYeoh(1e5, 1e4, 1e3))
+    x = _state(m, 3)
+    a = shell_energy(m, x, np.array([1000.0]), backend="numba")
+    b = shell_energy(m, x, np.array([1000.0]), backend="numpy")
+    assert a.energy == b.energy
+    np.testing.assert_array_equal(a.hess.toarray(), b.hess.toarray())
+    with pytest.raises(ConfigError):
+        shell_energy(m, x, np.array([1000.0]), backend="fortran")

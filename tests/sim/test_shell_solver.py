@@ -211,3 +211,30 @@ def test_bad_inputs_raise_config_error():
         SolverOptions(rtol_force=0.0)
     with pytest.raises(ConfigError):
         SolverOptions(dt=-1.0)
+
+
+def test_energy_backends_agree_in_the_solver():
+    pytest.importorskip("numba")
+    import dataclasses
+
+    m = _disk_with_floor(0.03, 5, 1e-3, Yeoh(1e5, 5e3, 200.0))
+    st0 = shell_rest_state(m)
+    cases = [(ShellInputs(np.array([2500.0])), SolverOptions(rtol_force=1e-9)),
+             (ShellInputs(np.array([2500.0])), SolverOptions(rtol_force=1e-9, dt=2e-3)),
+             (ShellInputs(np.array([0.0]), volumes=st0.volumes * 1.4), SolverOptions(rtol_force=1e-9)),
+             (ShellInputs(np.array([1500.0])), SolverOptions(rtol_force=1e-9, bending_hessian="gauss_newton"))]
+    for inputs, opts in cases:
+        out = {}
+        for be in ("numpy", "numba"):
+            cache = SolverCache()
+            r = shell_step(m, st0, inputs, dataclasses.replace(opts, energy_backend=be), cache)
+            assert r.converged
+            r2 = shell_step(m, r.state, inputs._replace(pressures=inputs.pressures * 1.1),
+                            dataclasses.replace(opts, energy_backend=be), cache)
+            assert r2.converged
+            out[be] = r2.state
+        np.testing.assert_allclose(out["numba"].x, out["numpy"].x, atol=1e-9)
+        np.testing.assert_allclose(out["numba"].pressures, out["numpy"].pressures, rtol=1e-7)
+        np.testing.assert_allclose(out["numba"].volumes, out["numpy"].volumes, rtol=1e-9)
+    with pytest.raises(ConfigError):
+        SolverOptions(energy_backend="fortran")
