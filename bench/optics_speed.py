@@ -6,6 +6,10 @@ plan (sensor placement + geometry + ray set-up), rebuild (Open3D BVH, eager), ra
 occlusion query) and gather; the per-chamber reference path; a table lookup; and the error of
 the fast path and of the table against the reference; then the fast path on the simulator's
 own rest meshes (with and without the bounce). Goal: <= 2 ms per frame for 12 LDRs.
+The fast path is timed with its default backend (numba when installed: keys without suffix)
+and with the numpy reference backend (keys ending in ``_numpy``); ``backends`` gives the
+default backend, the numba kernels' first-call cost in this process (compile, or load from
+the on-disk cache) and the largest relative difference between the two backends.
 Numbers are noisy on a shared machine: report the best of several runs.
 
     .venv/bin/python bench/optics_speed.py [--repeat 7] [--quick]
@@ -15,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import time
 
@@ -34,12 +39,12 @@ def best_of(fn, repeat):
     return best, out
 
 
-def split_best(fo, meshes, poses, repeat):
+def split_best(fo, meshes, poses, repeat, backend="auto"):
     best = None
     for _ in range(repeat):
         tm = {}
         t0 = time.perf_counter()
-        fast_frame_irradiance(fo, meshes, poses, timings=tm)
+        fast_frame_irradiance(fo, meshes, poses, timings=tm, backend=backend)
         tm["total"] = time.perf_counter() - t0
         if best is None or tm["total"] < best["total"]:
             best = tm
@@ -75,7 +80,9 @@ def robot_case(robot, repeat, quick):
     out = {"chambers": len(meshes), "faces_per_chamber": int(len(meshes[0].faces)), "ldrs": 12}
     settings = {"n_patches": lay.options["n_patches"], "element_angle": 0.35, "max_level": 2}
     t_build, fo = best_of(lambda: build_fast_optics(lay, rest_m, rest_p, **settings), 1)
-    out["fast"] = {"settings": settings, "setup_ms": round(t_build * 1e3, 1), "per_frame_ms": split_best(fo, meshes, poses, repeat)}
+    out["fast"] = {"settings": settings, "setup_ms": round(t_build * 1e3, 1),
+                   "per_frame_ms": split_best(fo, meshes, poses, repeat),
+                   "per_frame_ms_numpy": split_best(fo, meshes, poses, repeat, "numpy")}
     ref_model = build_optics_model(lay, None)  # per-face visibility, element_angle 0.1 rad, max level 4
     t_ref, e_ref = best_of(lambda: frame_irradiance(ref_model, meshes, poses), max(1, repeat // 3))
     e_fast = fast_frame_irradiance(fo, meshes, poses)
@@ -129,6 +136,7 @@ def sim_case(repeat):
         for label, bounce in (("direct+bounce", True), ("direct_only", False)):
             fo = build_fast_optics(lay, meshes, poses, bounce=bounce)
             res[label] = split_best(fo, meshes, poses, repeat)
+            res[label + "_numpy"] = split_best(fo, meshes, poses, repeat, "numpy")
         ref = frame_irradiance(build_optics_model(lay, None), meshes, poses)
         e = fast_frame_irradiance(build_fast_optics(lay, meshes, poses), meshes, poses)
         res["fast_vs_reference_max_rel_err"] = round(float(np.max(np.abs(e.total / ref.total - 1))), 4)
@@ -136,6 +144,30 @@ def sim_case(repeat):
         res["lux_mean"] = round(float(ref.total.mean()), 2)
         out[robot] = res
     return out
+
+
+def backends():
+    """The default backend, the numba kernels' first call (compile or cache load) and their parity."""
+    from softsense.optics.fast import _numba_kernels
+
+    lay = load_layout("membrane")
+    rest = membrane_scene((0, 0, 0, 0), n=8)
+    fo = build_fast_optics(lay, rest, {})
+    if _numba_kernels() is None:
+        return {"default": "numpy", "numba": "not installed"}
+    default = "numpy" if os.environ.get("SOFTSENSE_NO_NUMBA") else "numba"
+    t0 = time.perf_counter()
+    fast_frame_irradiance(fo, rest, {}, backend="numba")
+    first = time.perf_counter() - t0
+    err = 0.0
+    for c in ((0, 0, 0, 0), (0.004, 0.008, 0.012, 0.016)):
+        m = membrane_scene(c, n=8)
+        a, b = fast_frame_irradiance(fo, m, {}, backend="numba"), fast_frame_irradiance(fo, m, {}, backend="numpy")
+        for x, y in zip(a, b):
+            nz = y != 0
+            err = max(err, float(np.max(np.abs(x[nz] / y[nz] - 1), initial=0.0)),
+                      float(np.max(np.abs(x[~nz]), initial=0.0)))
+    return {"default": default, "numba_first_call_ms": round(first * 1e3, 1), "numba_vs_numpy_max_rel_diff": err}
 
 
 def rebuild_cost(repeat):
@@ -155,7 +187,7 @@ def main():
     ap.add_argument("--quick", action="store_true", help="coarser meshes (smoke run)")
     a = ap.parse_args()
     out = {"machine": {"python": platform.python_version(), "note": "shared 2-core machine; best of runs"},
-           "goal_ms_per_frame": 2.0, "open3d_rebuild_ms_by_triangles": rebuild_cost(a.repeat)}
+           "goal_ms_per_frame": 2.0, "backends": backends(), "open3d_rebuild_ms_by_triangles": rebuild_cost(a.repeat)}
     for robot in ("joint", "membrane"):
         out[robot] = robot_case(robot, a.repeat, a.quick)
     out["simulator_meshes"] = sim_case(a.repeat)

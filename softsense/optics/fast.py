@@ -11,10 +11,17 @@ one ray-engine build and one occlusion query for the whole robot.
 
 At the rest frame it equals ``frame_irradiance`` with the same settings (tested); under
 deformation the static refinement differs slightly from the per-frame adaptive one.
+
+The per-frame arithmetic has two backends around the same ray-engine calls: numba kernels
+(``_fast_kernels``, the default when numba is installed; ~1.5 ms per frame for the membrane
+simulator's 12 LDRs) and the vectorised numpy code here (the reference, ~4.5 ms). They
+cast the same rays and agree to rounding (tested).
 """
 
 from __future__ import annotations
 
+import logging
+import os
 import time
 from dataclasses import dataclass
 from typing import Mapping, Sequence
@@ -28,6 +35,8 @@ from softsense.optics.transport import (ChamberMesh, Irradiance, face_geometry, 
                                         subdivision_points)
 
 __all__ = ["FastOptics", "build_fast_optics", "fast_frame_irradiance"]
+
+log = logging.getLogger(__name__)
 
 _EPS = 1e-6
 
@@ -179,15 +188,27 @@ def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
 
 
-def fast_frame_irradiance(fo: FastOptics, meshes: Sequence[ChamberMesh], body_poses: Mapping[str, np.ndarray], *,
-                          engine: str | RayEngine = "open3d", timings: dict | None = None) -> Irradiance:
-    """Illuminance (lux) at every LDR channel for one frame, all chambers in one pass.
+BACKENDS = ("auto", "numba", "numpy")
+_KERNELS: dict = {}
 
-    meshes : one ChamberMesh per chamber with the topology given to build_fast_optics
-    (vertices (V_c, 3) float64 m robot frame); body_poses : body name -> (4, 4) robot-frame
-    pose (fixed bodies may be omitted). Returns Irradiance of (C_channels,) float64 lux.
-    """
-    t0 = time.perf_counter()
+
+def _numba_kernels():
+    """The module softsense.optics._fast_kernels (imports numba; kernels compile on first
+    call), or None when numba is not installed. Imported lazily: importing softsense does not
+    import numba."""
+    if "mod" not in _KERNELS:
+        try:
+            from softsense.optics import _fast_kernels
+        except ImportError as exc:
+            log.info("numba unavailable (%s): fast_frame_irradiance uses the numpy path", exc)
+            _fast_kernels = None
+        _KERNELS["mod"] = _fast_kernels
+    return _KERNELS["mod"]
+
+
+def _frame_inputs(fo: FastOptics, meshes: Sequence[ChamberMesh],
+                  body_poses: Mapping[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Checked frame: all chambers' vertices (V, 3) float64 m and body poses (B, 4, 4) in fo.bodies order."""
     if len(meshes) != len(fo.n_vertices):
         raise ConfigError(f"{len(meshes)} chamber meshes for {len(fo.n_vertices)} chambers")
     for m, nv in zip(meshes, fo.n_vertices):
@@ -202,7 +223,74 @@ def fast_frame_irradiance(fo: FastOptics, meshes: Sequence[ChamberMesh], body_po
             poses.append(np.eye(4))
         else:
             raise ConfigError(f"no pose given for moving body {b!r}")
-    Tb = np.stack(poses)
+    return V, np.stack(poses)
+
+
+def fast_frame_irradiance(fo: FastOptics, meshes: Sequence[ChamberMesh], body_poses: Mapping[str, np.ndarray], *,
+                          engine: str | RayEngine = "open3d", timings: dict | None = None,
+                          backend: str = "auto") -> Irradiance:
+    """Illuminance (lux) at every LDR channel for one frame, all chambers in one pass.
+
+    meshes : one ChamberMesh per chamber with the topology given to build_fast_optics
+    (vertices (V_c, 3) float64 m robot frame); body_poses : body name -> (4, 4) robot-frame
+    pose (fixed bodies may be omitted). Returns Irradiance of (C_channels,) float64 lux.
+
+    engine : ray engine name or instance (one build + one occlusion query per frame).
+    backend : where the per-frame arithmetic runs, around the same ray-engine calls:
+    ``"numba"`` (the compiled kernels of ``softsense.optics._fast_kernels``; compiled and
+    cached on first use, ConfigError without numba), ``"numpy"`` (the vectorised reference),
+    or ``"auto"`` (numba when importable and the environment variable SOFTSENSE_NO_NUMBA is
+    not set, else numpy). Both cast the same rays and agree to rounding (~1e-15 relative,
+    tested to 1e-9).
+    timings : if a dict, filled with the seconds spent in plan (sensor placement, sample
+    geometry, LED -> sample and sample -> LDR terms, ray set-up), rebuild (ray-engine build),
+    rays (occlusion query) and gather (visibility combination, first bounce), and the counts
+    n_rays, n_samples (static gather samples), n_active (samples that receive and send light).
+    The first numba call of a process also compiles (or loads from the disk cache) the
+    kernels, inside plan.
+    """
+    t0 = time.perf_counter()
+    if backend not in BACKENDS:
+        raise ConfigError(f"unknown backend {backend!r}; known: {list(BACKENDS)}")
+    kn = None
+    if backend == "numba" or (backend == "auto" and not os.environ.get("SOFTSENSE_NO_NUMBA")):
+        kn = _numba_kernels()
+        if kn is None and backend == "numba":
+            raise ConfigError("backend='numba' needs numba (pip install numba)")
+    V, Tb = _frame_inputs(fo, meshes, body_poses)
+    if kn is not None:
+        return _frame_numba(kn, fo, V, Tb, engine, timings, t0)
+    return _frame_numpy(fo, V, Tb, engine, timings, t0)
+
+
+def _frame_numba(kn, fo: FastOptics, V: np.ndarray, Tb: np.ndarray, engine: str | RayEngine, timings: dict | None,
+                 t0: float) -> Irradiance:
+    """fast_frame_irradiance with the numba kernels (see _fast_kernels)."""
+    (lp, gp, e_dir, ia, e_a, k_a, sp_a, n_a, org, u, tmax, i_d, i_l, i_g) = kn.plan(
+        V, fo.faces, Tb, fo.led_body, fo.led_pos, fo.led_dir, fo.led_i0, fo.led_m, fo.led_w, fo.rx_body, fo.rx_pts,
+        fo.rx_nrm, fo.rx_valid, fo.n_gather, fo.s_face, fo.s_bary, fo.s_frac, fo.s_cham, fo.s_patch, fo.rep_face,
+        fo.p_cham, _EPS)
+    t1 = time.perf_counter()
+    eng = make_engine(engine)
+    eng.build(V, fo.faces)
+    t2 = time.perf_counter()
+    occ = np.asarray(eng.occluded(org, u, tmax), dtype=bool) if len(org) else np.zeros(0, bool)
+    t3 = time.perf_counter()
+    direct, diffuse, specular = kn.gather(~occ, i_d, i_l, i_g, len(fo.rep_face), lp, gp, e_dir, ia, e_a, k_a, sp_a,
+                                          n_a, fo.s_cham, fo.s_patch, fo.s_rho, fo.s_f0, fo.s_gloss, fo.rx_w,
+                                          fo.rx_valid.shape[1], fo.n_gather)
+    m = fo.rx_valid
+    out = Irradiance((direct + diffuse + specular)[m], direct[m], diffuse[m], specular[m])
+    if timings is not None:
+        t4 = time.perf_counter()
+        timings.update(plan=t1 - t0, rebuild=t2 - t1, rays=t3 - t2, gather=t4 - t3, n_rays=len(org),
+                       n_samples=len(fo.s_face), n_active=len(ia))
+    return out
+
+
+def _frame_numpy(fo: FastOptics, V: np.ndarray, Tb: np.ndarray, engine: str | RayEngine, timings: dict | None,
+                 t0: float) -> Irradiance:
+    """fast_frame_irradiance in vectorised numpy (the reference backend)."""
     C, L = fo.led_i0.shape
     K, Q = fo.rx_valid.shape[1], len(fo.rx_w)
     G = fo.n_gather

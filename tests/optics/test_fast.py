@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from softsense.errors import ConfigError
 from softsense.optics import (IrradianceTable, build_fast_optics, build_optics_model, fast_frame_irradiance,
                               frame_irradiance, load_layout)
 from softsense.optics.testgeom import joint_scene, membrane_scene
@@ -89,3 +90,164 @@ def test_fast_direct_only_matches_reference_direct():
     np.testing.assert_allclose(a.total, b.total, rtol=1e-9)
     np.testing.assert_allclose(a.total, a.direct, rtol=0)
     assert np.all(a.diffuse == 0) and np.all(a.specular == 0)
+
+
+# ---- numba backend vs the numpy reference backend ---------------------------------------------
+
+PARITY_RTOL = 1e-9  # the backends differ only in floating-point order (measured ~1e-15)
+
+
+class _CountingEngine:
+    """The Open3D engine, counting the occluded rays of the last query."""
+
+    def __init__(self):
+        from softsense.optics import Open3DEngine
+        self.engine = Open3DEngine()
+        self.n_rays = self.n_occluded = 0
+
+    def build(self, vertices, faces):
+        self.engine.build(vertices, faces)
+
+    def occluded(self, origins, dirs, tmax):
+        occ = self.engine.occluded(origins, dirs, tmax)
+        self.n_rays, self.n_occluded = len(occ), int(occ.sum())
+        return occ
+
+    def closest_hit(self, origins, dirs):
+        return self.engine.closest_hit(origins, dirs)
+
+
+def _need_numba():
+    from softsense.optics.fast import _numba_kernels
+    if _numba_kernels() is None:
+        pytest.skip("numba not installed: only the numpy backend exists")
+
+
+def _both_backends(fo, meshes, poses):
+    """(numba, numpy) results, timings and counting engines for one frame."""
+    out = []
+    for backend in ("numba", "numpy"):
+        eng, tm = _CountingEngine(), {}
+        e = fast_frame_irradiance(fo, meshes, poses, engine=eng, timings=tm, backend=backend)
+        out.append((e, tm, eng))
+    return out
+
+
+def _assert_parity(a, b):
+    (ea, ta, ga), (eb, tb, gb) = a, b
+    for name in ("total", "direct", "diffuse", "specular"):
+        x, y = getattr(ea, name), getattr(eb, name)
+        assert x.shape == y.shape and np.all(np.isfinite(x)), name
+        np.testing.assert_allclose(x, y, rtol=PARITY_RTOL, atol=0, err_msg=name)
+    for k in ("n_rays", "n_samples", "n_active"):
+        assert ta[k] == tb[k], k
+    assert ga.n_occluded == gb.n_occluded
+    assert set(ta) == set(tb) >= {"plan", "rebuild", "rays", "gather"}
+
+
+def _top(st):
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = st.R, st.p
+    return T
+
+
+@pytest.fixture(scope="module")
+def sim_frames():
+    """The simulators' own chamber meshes: {robot: (rest (meshes, poses), {state: (meshes, poses)})}.
+
+    joint: rest and bent by unequal bellows pressures; membrane: rest, inflated, and under
+    vacuum (the sheet lands on the floor: many visibility rays are occluded)."""
+    try:
+        from softsense.sim import joint as J
+        from softsense.sim import membrane as M
+        from softsense.sim.bellows import joint_chamber_meshes
+        jm = J.load_joint("joint")
+        mm = M.load_membrane("membrane")
+    except Exception as exc:  # the simulators are other engineers' moving targets
+        pytest.skip(f"simulators unavailable: {exc!r}")
+    js = J.joint_rest_state(jm)
+    jb = J.step(jm, js, J.JointInputs(np.array([45e3, 5e3, 15e3])))
+    ms = M.membrane_rest_state(mm)
+    mi = M.step(mm, ms, M.MembraneInputs(np.array([10e3, 20e3, 30e3, 5e3])))
+    mv = M.step(mm, ms, M.MembraneInputs(np.array([-10e3, -20e3, 0.0, -5e3])))
+    assert jb.converged and mi.converged and mv.converged
+
+    def jf(st):
+        return joint_chamber_meshes(jm, st), {"top": _top(st)}
+
+    def mf(st):
+        return M.membrane_chamber_meshes(mm, st), {}
+
+    return {"joint": (jf(js), {"rest": jf(js), "bent": jf(jb.state)}),
+            "membrane": (mf(ms), {"rest": mf(ms), "inflated": mf(mi.state), "vacuum": mf(mv.state)})}
+
+
+@pytest.mark.parametrize("bounce", [True, False])
+@pytest.mark.parametrize("robot, state", [("joint", "rest"), ("joint", "bent"), ("membrane", "rest"),
+                                          ("membrane", "inflated"), ("membrane", "vacuum")])
+def test_numba_backend_equals_numpy_on_simulator_meshes(sim_frames, robot, state, bounce):
+    _need_numba()
+    (rest_m, rest_p), states = sim_frames[robot]
+    fo = build_fast_optics(load_layout(robot), rest_m, rest_p, bounce=bounce)
+    a, b = _both_backends(fo, *states[state])
+    _assert_parity(a, b)
+    e, tm, eng = a
+    if robot == "joint" or (bounce and state != "vacuum"):  # (the membrane's LDRs see no direct light)
+        assert np.all(e.total > 0)
+    if bounce:  # the glossy term is on (F0 > 0 in the layouts) and exercised
+        assert tm["n_active"] > 0 and np.any(e.specular > 0) and np.any(e.diffuse > 0)
+    else:
+        assert np.all(e.diffuse == 0) and np.all(e.specular == 0)
+    if robot == "joint":
+        assert np.any(e.direct > 0)
+    if bounce and (robot == "joint" or state == "vacuum"):  # some rays are blocked
+        assert 0 < eng.n_occluded < eng.n_rays
+
+
+def test_numba_backend_equals_numpy_padded_lens_gather_points():
+    """Padding (a chamber with fewer LEDs and LDRs), a 7-point LED lens, 3 gather points per
+    LDR, and randomised surfaces (Phong exponents not whole numbers: the pow branch)."""
+    _need_numba()
+    import dataclasses
+
+    from softsense.optics import randomize_layout
+
+    lay = load_layout("joint")
+    ch = lay.chambers
+    lay = dataclasses.replace(lay, options={**lay.options, "lens_points": 7, "gather_points": 3},
+                              chambers=(dataclasses.replace(ch[0], leds=ch[0].leds[:2], ldrs=ch[0].ldrs[:3]),)
+                              + ch[1:])
+    lay = randomize_layout(lay, np.random.default_rng(3))
+    rest = joint_scene(0.05, 0.0, **TUBE)
+    fo = build_fast_optics(lay, rest.meshes, {"top": rest.top_pose}, n_patches=64)
+    assert not fo.rx_valid.all() and fo.n_gather == 3 and np.any(fo.s_gloss != np.round(fo.s_gloss))
+    js = joint_scene(0.05, 0.4, 2.0, **TUBE)
+    with np.errstate(invalid="ignore", divide="ignore"):  # numpy: padding LED and LDR coincide
+        a, b = _both_backends(fo, js.meshes, {"top": js.top_pose})
+    _assert_parity(a, b)
+    assert a[0].total.shape == (11,) and np.any(a[0].specular > 0)
+
+
+def test_backend_choice():
+    lay = load_layout("membrane")
+    rest = membrane_scene((0, 0, 0, 0), n=6)
+    fo = build_fast_optics(lay, rest, {}, n_patches=32)
+    with pytest.raises(ConfigError, match="backend"):
+        fast_frame_irradiance(fo, rest, {}, backend="fortran")
+    ref = fast_frame_irradiance(fo, rest, {}, backend="numpy")
+    np.testing.assert_allclose(fast_frame_irradiance(fo, rest, {}).total, ref.total, rtol=PARITY_RTOL)
+
+
+def test_auto_backend_honours_softsense_no_numba(monkeypatch):
+    import softsense.optics.fast as F
+
+    lay = load_layout("membrane")
+    rest = membrane_scene((0, 0, 0, 0), n=6)
+    fo = build_fast_optics(lay, rest, {}, n_patches=32)
+
+    def boom(*a, **k):
+        raise AssertionError("numba path taken")
+
+    monkeypatch.setattr(F, "_frame_numba", boom)
+    monkeypatch.setenv("SOFTSENSE_NO_NUMBA", "1")
+    fast_frame_irradiance(fo, rest, {})  # auto -> numpy
