@@ -49,8 +49,10 @@ def normal(state):
 def test_load_si_units(model):
     assert model.cable_length == pytest.approx(0.055)
     assert model.laws.free_length == pytest.approx(0.050)
-    assert model.laws.axial_stiffness == pytest.approx(2000.0)
-    assert model.laws.area_eff == pytest.approx(np.pi * (0.5 * (0.0135 + 0.020)) ** 2)
+    laws = model.config["mechanics"]["laws"]  # file units (N/mm, mm^2) -> SI
+    assert model.laws.axial_stiffness == pytest.approx(laws["axial_stiffness_N_per_mm"] * 1e3)
+    assert model.laws.area_eff == pytest.approx(laws["area_eff_mm2"] * 1e-6)
+    assert model.laws.bending_stiffness == pytest.approx(laws["bending_stiffness_Nmm_per_deg"] * 1e-3 * 180 / np.pi)
     assert model.burst_pressure == pytest.approx(100e3)
     assert model.top_mass == pytest.approx(0.160)
     np.testing.assert_allclose(np.linalg.norm(model.bottom_attach[:, :2], axis=1), 0.025)
@@ -136,7 +138,7 @@ def test_rotating_pressures_rotates_pose_by_120_degrees(model, pressures):
 
 def test_equal_pressures_pure_elongation_until_cable_taut(model):
     heights, tensions = [], []
-    for p in np.arange(0, 61, 5) * KPA:
+    for p in np.concatenate([np.arange(0, 5, 0.5), np.arange(5, 61, 5)]) * KPA:
         st = solve(model, [p, p, p])
         np.testing.assert_allclose(st.rotvec, 0, atol=1e-8)
         np.testing.assert_allclose(st.p[:2], 0, atol=1e-10)
@@ -156,7 +158,7 @@ def test_equal_pressures_pure_elongation_until_cable_taut(model):
     e = (model.cable_length - L.free_length) / L.free_length
     p = 60 * KPA
     f_el = (L.axial_stiffness + L.axial_pressure_stiffening * p) * L.free_length * (e + L.axial_cubic * e**3)
-    expected = 3 * (p * L.area_eff - f_el) - model.top_mass * 9.81
+    expected = 3 * (p * L.area_eff * (1 + L.area_slope * e) - f_el) - model.top_mass * 9.81
     assert tensions[i] == pytest.approx(expected, rel=1e-9)
 
 
@@ -177,7 +179,7 @@ def test_one_bellows_bends_away(model, rest, i):
 def test_payload_lowers_without_tilt(model):
     z = []
     for m in np.arange(0, 0.51, 0.05):
-        st = solve(model, [6 * KPA] * 3, payload=m)
+        st = solve(model, [2 * KPA] * 3, payload=m)  # low enough that the cable stays slack
         np.testing.assert_allclose(st.rotvec, 0, atol=1e-9)
         z.append(st.p[2])
     assert np.all(np.diff(z) < 0)
