@@ -15,7 +15,7 @@ def cfg():
 
 
 def test_config_from_toml_in_si(cfg):
-    assert cfg.pressure_max == pytest.approx(60e3)
+    assert cfg.pressure_max == pytest.approx(30e3)
     assert cfg.burst_pressure == pytest.approx(100e3)
     assert cfg.time_constant == pytest.approx(0.06)
     assert cfg.train_payload_kg == (0.0, 0.1, 0.2, 0.3, 0.4, 0.5)
