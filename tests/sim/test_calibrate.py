@@ -174,6 +174,20 @@ def test_calibrated_joint_keeps_its_physics(calib):
         assert np.argmax(L) == i
 
 
+def test_shipped_laws_are_the_calibration(calib):
+    # assets/robots/joint.toml carries the laws `softsense calibrate joint` fitted on the full
+    # default grid: on this test's reduced grid of shell samples they must fit as well as a fresh fit
+    shipped = load_joint("joint").laws
+    s = calib.samples
+    fmax = np.max(np.abs(s.axial_force))
+    mmax = np.max(np.abs(s.bend_moment))
+    f_err = np.max(np.abs(-axial_force(shipped, s.axial_strain, s.axial_pressure) - s.axial_force)) / fmax
+    m_err = np.max(np.abs(bending_moment(shipped, s.bend_angle, s.bend_pressure) - s.bend_moment)) / mmax
+    f_fit = np.max(np.abs(calib.residuals["axial_N"])) / fmax
+    assert f_err < max(0.08, 1.5 * f_fit), (f_err, f_fit)
+    assert m_err < 0.05, m_err
+
+
 def test_bad_inputs_raise(bs):
     with pytest.raises(ConfigError):
         bellows_shell_model("joint", n_around=4)
