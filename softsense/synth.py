@@ -65,8 +65,11 @@ EPISODE_DEFAULTS: dict[str, Any] = {
     # membrane 20 Hz, where the shell solve dominates; the error against solving every frame
     # is measured by tests/test_synth.py)
     "mechanics_rate_hz": 0.0,
-    # ... and a solve wherever a chamber pressure moved by more than this since the last one
-    "mechanics_max_change_kPa": 0.5,
+    # ... and earlier wherever a chamber pressure moved by more than this since the last solve,
+    # or left the straight line between two solves by more than mechanics_max_deviation_kPa
+    # (softsense.synth._solve_frames)
+    "mechanics_max_change_kPa": 2.0,
+    "mechanics_max_deviation_kPa": 0.1,
     # the light model; false writes pressures only (no LDR channels)
     "optics": True,
     # "direct": ray-cast every mechanics frame; "table": direct term exact per frame, blocked
@@ -267,29 +270,48 @@ def _mechanics_rate(kind: str, ep: Mapping[str, Any]) -> float:
     return min(rate, float(ep["marker_rate_hz"]))
 
 
-def _solve_frames(inputs: np.ndarray, marker_rate: float, mech_rate: float, max_change: float) -> np.ndarray:
+def _solve_frames(inputs: np.ndarray, marker_rate: float, mech_rate: float, max_change: float,
+                  max_deviation: float) -> np.ndarray:
     """Marker frames at which the mechanics is solved.
 
-    inputs : (T, n) float64, the frames' actuation inputs (pressures Pa, payload ...)
-    At least every ``marker_rate / mech_rate``-th frame, and earlier wherever an input moved by
-    more than ``max_change`` since the last solve (steps, fast ramps; then the frame before it is
-    solved too, so that no interpolated interval spans the turn), and always the first and last
-    frame. Returns (K,) int64, increasing.
+    inputs : (T, n) float64, the frames' actuation inputs (pressures Pa); max_change,
+    max_deviation : same unit as ``inputs``.
+    Greedy piecewise-linear cover of the input path: from the last solved frame an interval is
+    extended frame by frame while (a) it spans at most ``marker_rate / mech_rate`` frames,
+    (b) no input moved by more than ``max_change`` across it (the response is nonlinear in the
+    inputs), and (c) the inputs inside it stay within ``max_deviation`` of the straight line
+    between its ends (so a step's onset, a reversal or the knee of the valve lag is a solve
+    frame and no interpolated interval spans it). Always the first and last frame.
+    Returns (K,) int64, increasing.
     """
     step = int(round(marker_rate / mech_rate))
     if step < 1 or abs(marker_rate / step - mech_rate) > 1e-9:
         raise ConfigError(f"episode.mechanics_rate_hz {mech_rate} must divide the marker rate {marker_rate}")
-    T = len(inputs)
-    if step == 1:
+    x = np.asarray(inputs, dtype=np.float64).reshape(len(inputs), -1)
+    T = len(x)
+    if step == 1 or T <= 2:
         return np.arange(T)
+
+    def ok(a: int, b: int) -> bool:
+        if b - a > step:
+            return False
+        if np.max(np.abs(x[b] - x[a])) > max_change:
+            return False
+        if b - a < 2:
+            return True
+        w = (np.arange(1, b - a) / (b - a))[:, None]
+        chord = x[a] * (1 - w) + x[b] * w
+        return bool(np.max(np.abs(x[a + 1:b] - chord)) <= max_deviation)
+
     idx = [0]
-    for i in range(1, T):
-        if i - idx[-1] >= step:
-            idx.append(i)
-        elif np.max(np.abs(inputs[i] - inputs[idx[-1]])) > max_change:
-            if idx[-1] != i - 1:
-                idx.append(i - 1)  # the input may have turned between i - 1 and i: pin both sides
-            idx.append(i)
+    i = 1
+    while i < T:
+        if ok(idx[-1], i):
+            i += 1
+            continue
+        end = i - 1 if i - 1 > idx[-1] else i
+        idx.append(end)
+        i = end + 1
     if idx[-1] != T - 1:
         idx.append(T - 1)
     return np.asarray(idx, dtype=np.int64)
@@ -362,7 +384,7 @@ def simulate_episode(robot: str = "joint", *, duration_s: float = 10.0, seed: in
     T = len(act.times)
     optics, mode, table_key = _make_optics(models, sim, ep) if ep["optics"] else (None, "off", None)
     solve_idx = _solve_frames(act.pressures, rate, _mechanics_rate(models.kind, ep),
-                              float(ep["mechanics_max_change_kPa"]) * 1e3)
+                              float(ep["mechanics_max_change_kPa"]) * 1e3, float(ep["mechanics_max_deviation_kPa"]) * 1e3)
     n_markers = len(models.layout_names)
     truth_s = np.empty((len(solve_idx), n_markers, 3))
     conv_s = np.zeros(len(solve_idx), dtype=bool)
@@ -418,6 +440,7 @@ def simulate_episode(robot: str = "joint", *, duration_s: float = 10.0, seed: in
         "duration_s": float(duration_s),
         "nonconverged_frames": n_bad,
         "mechanics_rate_hz": _mechanics_rate(models.kind, ep),
+        "mechanics_solves": int(len(solve_idx)),
         "optics_mode": mode,
         "optics_table_key": table_key,
         "robot_to_lab": moc.robot_to_lab.tolist(),

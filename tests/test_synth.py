@@ -59,10 +59,38 @@ def test_bad_config_is_refused_before_work():
         simulate_episode("joint", duration_s=1.0, sequence="holdout")
 
 
+def test_solve_frames_pin_steps_and_follow_ramps():
+    from softsense.synth import _solve_frames
+
+    T = 200
+    t = np.arange(T)
+    # constant input: the regular rate (every 5th frame at 20 of 100 Hz) and the last frame
+    idx = _solve_frames(np.zeros((T, 2)), 100.0, 20.0, 2e3, 100.0)
+    np.testing.assert_array_equal(idx, np.r_[np.arange(0, T, 5), T - 1])
+    # a step at frame 103 with a first-order lag: 102 (the last frame before it) is solved, and
+    # every interval keeps the input within the bounds
+    x = np.where(t >= 103, 20e3 * (1 - np.exp(-(t - 102) / 6.0)), 0.0)[:, None] * [1.0, 0.5]
+    idx = _solve_frames(x, 100.0, 20.0, 2e3, 100.0)
+    assert 102 in idx and 103 in idx
+    assert idx[0] == 0 and idx[-1] == T - 1 and np.all(np.diff(idx) >= 1) and np.all(np.diff(idx) <= 5)
+    for a, b in zip(idx[:-1], idx[1:]):
+        assert np.max(np.abs(x[b] - x[a])) <= 2e3 or b == a + 1
+        w = (np.arange(a, b + 1) - a) / (b - a)
+        chord = x[a] * (1 - w[:, None]) + x[b] * w[:, None]
+        assert np.max(np.abs(x[a:b + 1] - chord)) <= 100.0 + 1e-9
+    # a straight ramp of 0.3 kPa per frame: limited by the 2 kPa change, not the deviation
+    r = _solve_frames((300.0 * t)[:, None], 100.0, 20.0, 2e3, 100.0)
+    assert np.all(np.diff(r)[:-1] == 5)
+    r = _solve_frames((600.0 * t)[:, None], 100.0, 20.0, 2e3, 100.0)
+    assert np.all(np.diff(r)[:-1] == 3)
+
+
 @pytest.mark.slow
 def test_membrane_adaptive_mechanics_rate_matches_solving_every_frame():
-    """The membrane is solved at >= 20 Hz plus wherever a pressure moved by > 0.5 kPa; the
-    interpolated markers and sensor counts must match solving all 100 frames per second."""
+    """The membrane is solved at >= 20 Hz plus wherever a pressure moved by > 2 kPa or left the
+    chord between solves by > 0.1 kPa; the interpolated markers and sensor counts must match
+    solving all 100 frames per second (measured on 6 s, seed 2: train max 0.22 mm, p99 0.011 mm,
+    1 count; test 0.11 mm, 0.028 mm, 2 counts; against 0.2 mm of marker noise)."""
     fast = simulate_episode("membrane", duration_s=3.0, seed=2)
     full = simulate_episode("membrane", duration_s=3.0, seed=2, overrides={"episode": {"mechanics_rate_hz": 100.0}})
     assert fast.capture.metadata["mechanics_rate_hz"] == 20.0
