@@ -21,7 +21,7 @@ import numpy as np  # noqa: E402
 
 from softsense.synth import static_response  # noqa: E402
 
-ROBOTS = {"joint": (3, 4, 45e3), "membrane": (4, 3, 28e3)}
+ROBOTS = {"joint": (3, 4, 30e3), "membrane": (4, 3, 30e3)}  # the actuation ranges
 
 
 def main() -> int:

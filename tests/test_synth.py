@@ -101,7 +101,7 @@ def test_membrane_adaptive_mechanics_rate_matches_solving_every_frame():
     assert dc.max() <= 3
 
 
-@pytest.mark.parametrize("robot, n, per_chamber, pmax", [("joint", 3, 4, 40e3), ("membrane", 4, 3, 25e3)])
+@pytest.mark.parametrize("robot, n, per_chamber, pmax", [("joint", 3, 4, 30e3), ("membrane", 4, 3, 25e3)])
 def test_every_ldr_responds_to_its_own_chamber(robot, n, per_chamber, pmax):
     """Sensitivity above the ADC noise (~0.7 LSB) for every LDR to its own chamber, and
     different signal patterns for different chambers."""
