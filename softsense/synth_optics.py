@@ -656,7 +656,9 @@ class OpticsTables:
         if b not in p["scenes"]:
             if p.get("model") is None or self.layout is None:
                 raise ConfigError("exact direct fallback needs the mechanical model and the layout")
-            p["scenes"][b] = BellowsScene(p["model"], self.layout, b, bounce=False)
+            # ~80 direct rays against one bellows (~2k triangles): the brute-force numba engine
+            # (~0.3 ms, no Open3D import in the simulate workers) instead of an Embree scene
+            p["scenes"][b] = BellowsScene(p["model"], self.layout, b, bounce=False, engine="numba")
         p["stats"]["exact_direct"] += 1
         return p["scenes"][b].irradiance(twist).direct
 

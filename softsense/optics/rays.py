@@ -22,7 +22,7 @@ from softsense.errors import ConfigError
 
 __all__ = ["RayHits", "RayEngine", "NumpyEngine", "Open3DEngine", "make_engine", "ENGINES"]
 
-ENGINES = ("open3d", "numpy")
+ENGINES = ("open3d", "numpy", "numba")
 
 
 class RayHits(NamedTuple):
@@ -197,12 +197,17 @@ class Open3DEngine:
 
 
 def make_engine(engine: str | RayEngine = "open3d") -> RayEngine:
-    """A ray engine from a name (``"open3d"``, ``"numpy"``) or pass an engine through."""
+    """A ray engine from a name (``"open3d"``, ``"numpy"``, ``"numba"``: brute force for small
+    scenes, :mod:`softsense.optics.rays_numba`) or pass an engine through."""
     if isinstance(engine, str):
         if engine == "open3d":
             return Open3DEngine()
         if engine == "numpy":
             return NumpyEngine()
+        if engine == "numba":
+            from softsense.optics.rays_numba import NumbaEngine
+
+            return NumbaEngine()
         raise ConfigError(f"unknown ray engine {engine!r}; known: {list(ENGINES)}")
     if not isinstance(engine, RayEngine):
         raise ConfigError(f"{engine!r} is not a RayEngine (needs build, occluded, closest_hit)")

@@ -75,3 +75,30 @@ def test_make_engine_rejects_unknown():
         make_engine(object())
     with pytest.raises(ConfigError):
         NumpyEngine().build(np.zeros((3, 3)), np.array([[0, 1, 5]]))
+
+
+def test_numba_engine_equals_numpy_engine():
+    from softsense.optics.rays_numba import NumbaEngine
+
+    t = _bellows()
+    rng = np.random.default_rng(2)
+    o = rng.uniform([-0.006, -0.006, 0.005], [0.006, 0.006, 0.03], (2000, 3))
+    d = rng.normal(size=(2000, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    ref, nb = NumpyEngine(), make_engine("numba")
+    assert isinstance(nb, NumbaEngine)
+    for e in (ref, nb):
+        e.build(t.mesh.vertices, t.mesh.faces)
+    a, b = ref.closest_hit(o, d), nb.closest_hit(o, d)
+    np.testing.assert_array_equal(a.face, b.face)
+    np.testing.assert_allclose(a.t, b.t, rtol=1e-12)
+    tmax = a.t * rng.uniform(0.5, 1.5, len(o))
+    np.testing.assert_array_equal(nb.occluded(o, d, tmax), ref.occluded(o, d, tmax))
+    np.testing.assert_array_equal(nb.occluded(o, d, tmax), tmax > a.t)
+    # a ray that misses everything, and an empty scene
+    far = np.array([[1.0, 1.0, 1.0]])
+    assert not nb.occluded(far, np.array([[0, 0, 1.0]]), np.array([1.0]))[0]
+    assert nb.closest_hit(far, np.array([[0, 0, 1.0]])).face[0] == -1
+    empty = NumbaEngine()
+    empty.build(np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64))
+    assert not empty.occluded(o[:3], d[:3], np.ones(3)).any()
