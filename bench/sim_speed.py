@@ -1,26 +1,39 @@
 """Real-time factor of `softsense simulate` per robot: simulated seconds per wall second,
 whole pipeline (mechanics, optics, LDR electronics, virtual Vicon, writing the Nexus CSV).
 
-    .venv/bin/python bench/sim_speed.py [--joint-s 30] [--membrane-s 10] [--workers 1]
+    .venv/bin/python bench/sim_speed.py [--joint-s 120] [--membrane-s 30] [--workers 2]
 
-A warm-up episode runs first (numba compilation, optics table build/cache), as in a long
-`simulate` run where they are paid once per process.
+A warm-up episode runs first in this process (numba compilation, optics table build/cache).
+With --workers K, K episodes of the given length run in K spawned worker processes, as
+`softsense simulate --workers K` does; each worker pays a start-up (imports, numba cache
+loads, optics tables, Open3D) once, reported separately as ``worker_startup_s`` (a fresh
+process's first 0.1 s episode). Dataset runs last minutes per worker, so the default episode
+lengths are long enough for that start-up to be a small share, as it is in real use.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import subprocess
 import sys
 import tempfile
 import time
 
 
+def _startup(robot: str) -> float:
+    """Seconds a fresh process needs for its first 0.1 s episode (imports, caches, tables)."""
+    code = ("import time; t = time.perf_counter(); from softsense.synth import simulate_episode; "
+            f"simulate_episode({robot!r}, duration_s=0.1, seed=1); print(time.perf_counter() - t)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    return round(float(out.strip().splitlines()[-1]), 2)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--joint-s", type=float, default=30.0)
-    ap.add_argument("--membrane-s", type=float, default=10.0)
-    ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--joint-s", type=float, default=120.0)
+    ap.add_argument("--membrane-s", type=float, default=30.0)
+    ap.add_argument("--workers", type=int, default=2)
     args = ap.parse_args()
     from softsense.synth_commands import simulate_to_files
 
@@ -37,7 +50,8 @@ def main() -> int:
         out[robot] = {"robot_time_s": robot_time, "wall_s": round(wall, 2), "real_time_factor": round(robot_time / wall, 2),
                       "simulate_s": round(sum(r["simulate_s"] for r in recs), 2),
                       "write_s": round(sum(r["write_s"] for r in recs), 2), "warmup_s": round(warm, 2),
-                      "workers": args.workers, "goal": 20 if robot == "joint" else 5}
+                      "workers": args.workers, "worker_startup_s": _startup(robot),
+                      "goal": 20 if robot == "joint" else 5}
     json.dump(out, sys.stdout, indent=1)
     print()
     return 0
