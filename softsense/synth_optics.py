@@ -658,7 +658,8 @@ class OpticsTables:
                 raise ConfigError("exact direct fallback needs the mechanical model and the layout")
             # ~80 direct rays against one bellows (~2k triangles): the brute-force numba engine
             # (~0.3 ms, no Open3D import in the simulate workers) instead of an Embree scene
-            p["scenes"][b] = BellowsScene(p["model"], self.layout, b, bounce=False, engine="numba")
+            eng = None if os.environ.get("SOFTSENSE_NO_NUMBA") else "numba"
+            p["scenes"][b] = BellowsScene(p["model"], self.layout, b, bounce=False, engine=eng)
         p["stats"]["exact_direct"] += 1
         return p["scenes"][b].irradiance(twist).direct
 
