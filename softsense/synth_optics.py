@@ -66,6 +66,7 @@ from typing import Any, Mapping, NamedTuple
 import numpy as np
 
 from softsense import __version__
+from softsense._numba import numba_disabled
 from softsense.errors import ConfigError
 from softsense.optics.layout import ChamberSensors, SensorLayout
 from softsense.optics.table import IrradianceTable
@@ -658,7 +659,7 @@ class OpticsTables:
                 raise ConfigError("exact direct fallback needs the mechanical model and the layout")
             # ~80 direct rays against one bellows (~2k triangles): the brute-force numba engine
             # (~0.3 ms, no Open3D import in the simulate workers) instead of an Embree scene
-            eng = None if os.environ.get("SOFTSENSE_NO_NUMBA") else "numba"
+            eng = None if numba_disabled() else "numba"
             p["scenes"][b] = BellowsScene(p["model"], self.layout, b, bounce=False, engine=eng)
         p["stats"]["exact_direct"] += 1
         return p["scenes"][b].irradiance(twist).direct

@@ -21,13 +21,13 @@ cast the same rays and agree to rounding (tested).
 from __future__ import annotations
 
 import logging
-import os
 import time
 from dataclasses import dataclass
 from typing import Mapping, Sequence
 
 import numpy as np
 
+from softsense._numba import kernel_module, numba_disabled
 from softsense.errors import ConfigError
 from softsense.optics.layout import SensorLayout, chamber_sensors, surface_model
 from softsense.optics.rays import RayEngine, make_engine
@@ -189,21 +189,10 @@ def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 BACKENDS = ("auto", "numba", "numpy")
-_KERNELS: dict = {}
-
-
 def _numba_kernels():
-    """The module softsense.optics._fast_kernels (imports numba; kernels compile on first
-    call), or None when numba is not installed. Imported lazily: importing softsense does not
-    import numba."""
-    if "mod" not in _KERNELS:
-        try:
-            from softsense.optics import _fast_kernels
-        except ImportError as exc:
-            log.info("numba unavailable (%s): fast_frame_irradiance uses the numpy path", exc)
-            _fast_kernels = None
-        _KERNELS["mod"] = _fast_kernels
-    return _KERNELS["mod"]
+    """The module softsense.optics._fast_kernels, or None without numba (lazy: importing
+    softsense does not import numba)."""
+    return kernel_module("softsense.optics._fast_kernels")
 
 
 def _frame_inputs(fo: FastOptics, meshes: Sequence[ChamberMesh],
@@ -253,7 +242,7 @@ def fast_frame_irradiance(fo: FastOptics, meshes: Sequence[ChamberMesh], body_po
     if backend not in BACKENDS:
         raise ConfigError(f"unknown backend {backend!r}; known: {list(BACKENDS)}")
     kn = None
-    if backend == "numba" or (backend == "auto" and not os.environ.get("SOFTSENSE_NO_NUMBA")):
+    if backend == "numba" or (backend == "auto" and not numba_disabled()):
         kn = _numba_kernels()
         if kn is None and backend == "numba":
             raise ConfigError("backend='numba' needs numba (pip install numba)")

@@ -48,7 +48,6 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import os
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
@@ -56,6 +55,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from softsense._numba import kernel_module, numba_disabled
 from softsense.errors import ConfigError
 from softsense.sim.shell_mesh import interior_hinges, mesh_volume_hess_blocks, skew
 
@@ -774,19 +774,9 @@ def _csr(pat: _Pattern, data: np.ndarray) -> sp.csr_matrix:
 
 # ----------------------------------------------------------------------------- numba backend
 
-_KERNELS: dict = {}
-
-
 def _kernel_module():
     """softsense.sim._shell_kernels (numba-compiled on first use, cached on disk), or None without numba."""
-    if "mod" not in _KERNELS:
-        try:
-            from softsense.sim import _shell_kernels as mod
-        except ImportError as exc:
-            log.info("numba unavailable (%s): shell_energy uses the numpy path", exc)
-            mod = None
-        _KERNELS["mod"] = mod
-    return _KERNELS["mod"]
+    return kernel_module("softsense.sim._shell_kernels")
 
 
 def _energy_backend(backend: str):
@@ -794,7 +784,7 @@ def _energy_backend(backend: str):
     if backend == "numpy":
         return None
     if backend == "auto":
-        return None if os.environ.get("SOFTSENSE_NO_NUMBA") else _kernel_module()
+        return None if numba_disabled() else _kernel_module()
     if backend == "numba":
         kn = _kernel_module()
         if kn is None:
