@@ -75,8 +75,15 @@ EPISODE_DEFAULTS: dict[str, Any] = {
     # "direct": ray-cast every mechanics frame; "table": direct term exact per frame, blocked
     # fraction and first bounce interpolated over each bellows' (length, bend_x, bend_y)
     # (softsense.synth_optics; joint only; error <= 1 % / 1 ADC count, tests/test_synth_optics.py);
-    # "auto": table for the joint, direct for the membrane
+    # "auto": table for the joint, direct for the membrane (and for the joint with joint_mesh = "shell")
     "optics_mode": "auto",
+    # joint only: where the bellows' inner surfaces (what the optics sees) come from. "reduced":
+    # the corrugated profile swept along each bellows' uniform-strain curve (cheap, the default);
+    # "shell": high fidelity, the thin-shell bellows of [calibration.shell] solved every mechanics
+    # frame with its cap pose prescribed by the reduced state (softsense.sim.bellows_hifi; ~70 ms
+    # per frame, ~0.14 x real time, bench/joint_hifi.py; the markers are unchanged; optics "table"
+    # is refused, its tables are built from reduced meshes, so "auto" means "direct")
+    "joint_mesh": "reduced",
     # draw the sensor build (per-unit LED/LDR spread, placement jitter) from the layout ranges
     "randomize_sensors": True,
     "sensor_build_seed": 0,
@@ -164,6 +171,18 @@ def _build(cfg: Mapping[str, Any]) -> _Models:
         raise ConfigError("episode.optics_mode must be 'auto', 'direct' or 'table'")
     if ep["optics_mode"] == "table" and kind != "joint":
         raise ConfigError("episode.optics_mode = 'table' is only available for the joint")
+    joint_mesh = ep.get("joint_mesh", "reduced")
+    if joint_mesh not in ("reduced", "shell"):
+        raise ConfigError(f"episode.joint_mesh must be 'reduced' or 'shell', got {joint_mesh!r}")
+    if joint_mesh == "shell":
+        if kind != "joint":
+            raise ConfigError("episode.joint_mesh = 'shell' is only available for the joint")
+        if ep["optics_mode"] == "table":
+            raise ConfigError("episode.optics_mode = 'table' needs episode.joint_mesh = 'reduced' (the tables are "
+                              "built from the reduced meshes); use 'direct' or 'auto' with the shell meshes")
+        from softsense.sim.bellows_hifi import shell_settings
+
+        shell_settings(mech)  # validates [calibration.shell] before any work
     if ep["sensor_rate_hz"] % ep["marker_rate_hz"] != 0:
         raise ConfigError("episode.sensor_rate_hz must be an integer multiple of episode.marker_rate_hz")
     if abs(moc.rate_hz - ep["marker_rate_hz"]) > 1e-9:
@@ -178,27 +197,59 @@ def episode_seed(seed: int, episode: int, sequence: str) -> np.random.SeedSequen
 
 
 class _JointSim:
+    """The reduced joint; ``mesh_mode`` "reduced" sweeps the bellows meshes from the reduced state,
+    "shell" solves the shell bellows (softsense.sim.bellows_hifi) in ``step`` so that ``meshes()``
+    stays cheap; a frame whose shell solve did not converge is not converged."""
+
     n_chambers = 3
 
-    def __init__(self, model: Any):
+    def __init__(self, model: Any, mesh_mode: str = "reduced"):
         from softsense.sim import joint as J
         from softsense.sim.bellows import joint_chamber_meshes
 
         self._J, self._meshes = J, joint_chamber_meshes
         self.model = model
         self.state = J.joint_rest_state(model)
+        self.mesh_mode = mesh_mode
+        self.shell_failures = 0  # frames whose shell solve did not converge
+        if mesh_mode == "shell":
+            from softsense.sim import bellows_hifi as BH
+            from softsense.sim.shell import SolverCache
+
+            self._BH = BH
+            self.hifi = BH.make_shell_bellows(model)
+            self.hifi_state = BH.shell_bellows_rest_state(self.hifi)
+            self._caches = [SolverCache() for _ in range(3)]
+            # the rest meshes (the optics' topology and rest frame) from the same mode
+            if not self._solve_shell(np.zeros(3)):
+                raise RuntimeError("shell bellows did not converge at the joint's rest state (a model error)")
+            self.shell_failures = 0
+        elif mesh_mode != "reduced":
+            raise ConfigError(f"joint mesh mode must be 'reduced' or 'shell', got {mesh_mode!r}")
+
+    def _solve_shell(self, pressures: np.ndarray) -> bool:
+        meshes, self.hifi_state, ok = self._BH.shell_chamber_meshes(
+            self.hifi, self.hifi_state, self.model, self.state, pressures, caches=self._caches)
+        self._shell_meshes = meshes
+        if not ok.all():
+            self.shell_failures += 1
+        return bool(ok.all())
 
     def step(self, pressures: np.ndarray, payload: float, force: np.ndarray, force_point: np.ndarray,
              dt: float = 0.0) -> bool:
         res = self._J.step(self.model, self.state, self._J.JointInputs(pressures, payload, force, force_point))
         if res.converged:
             self.state = res.state
+            if self.mesh_mode == "shell":  # the previous shapes stay where the reduced step failed
+                return self._solve_shell(np.asarray(pressures, dtype=np.float64))
         return bool(res.converged)
 
     def markers(self) -> np.ndarray:
         return self._J.joint_marker_positions(self.model, self.state)
 
     def meshes(self) -> list:
+        if self.mesh_mode == "shell":
+            return list(self._shell_meshes)
         return self._meshes(self.model, self.state)
 
     def poses(self) -> dict[str, np.ndarray]:
@@ -240,7 +291,14 @@ class _MembraneSim:
 
 def _optics_mode(kind: str, ep: Mapping[str, Any]) -> str:
     mode = ep["optics_mode"]
-    return ("table" if kind == "joint" else "direct") if mode == "auto" else mode
+    table_ok = kind == "joint" and ep.get("joint_mesh", "reduced") == "reduced"
+    return ("table" if table_ok else "direct") if mode == "auto" else mode
+
+
+def _make_sim(models: _Models, ep: Mapping[str, Any]) -> Any:
+    if models.kind == "joint":
+        return _JointSim(models.mech, ep.get("joint_mesh", "reduced"))
+    return _MembraneSim(models.mech)
 
 
 def _make_optics(models: _Models, sim: Any, ep: Mapping[str, Any]) -> tuple[Callable[[], np.ndarray], str, str | None]:
@@ -379,7 +437,7 @@ def simulate_episode(robot: str = "joint", *, duration_s: float = 10.0, seed: in
     from softsense.sim.actuation import actuation_sequence
     from softsense.sim.mocap import virtual_mocap
 
-    sim = _JointSim(models.mech) if models.kind == "joint" else _MembraneSim(models.mech)
+    sim = _make_sim(models, ep)
     act = actuation_sequence(models.actuation, sim.n_chambers, duration_s, rate, s_act, sequence=sequence)
     T = len(act.times)
     optics, mode, table_key = _make_optics(models, sim, ep) if ep["optics"] else (None, "off", None)
@@ -443,6 +501,9 @@ def simulate_episode(robot: str = "joint", *, duration_s: float = 10.0, seed: in
         "mechanics_solves": int(len(solve_idx)),
         "optics_mode": mode,
         "optics_table_key": table_key,
+        "joint_mesh": getattr(sim, "mesh_mode", None),
+        "joint_mesh_shell": dict(sim.hifi.settings) if getattr(sim, "mesh_mode", None) == "shell" else None,
+        "joint_mesh_shell_failures": int(getattr(sim, "shell_failures", 0)),
         "robot_to_lab": moc.robot_to_lab.tolist(),
         "softsense_version": __version__,
         "provenance": provenance(tool="softsense.synth.simulate_episode", config=public_cfg, seed=int(seed),
@@ -478,7 +539,7 @@ def static_response(robot: str, pressures: np.ndarray, *, overrides: Mapping[str
 
     cfg = make_config(robot, overrides)
     models = _build(cfg)
-    sim = _JointSim(models.mech) if models.kind == "joint" else _MembraneSim(models.mech)
+    sim = _make_sim(models, cfg["episode"])
     optics = _optics_fn(models.layout, sim)
     P = np.atleast_2d(np.asarray(pressures, dtype=np.float64))
     lux = np.empty((len(P), len(models.layout.channels)))

@@ -3,6 +3,8 @@
 * ``joint``/``bellows``: the continuum joint as a reduced model (three bellows as elastic
   elements between two rigid frames, a one-sided cable, payload, pushes; Newton on the top
   frame's 6 DOF) and the deformed inner surface of each bellows for the optics.
+* ``bellows_hifi``: high-fidelity bellows meshes from the thin-shell model of one bellows (the
+  calibration's), driven by the reduced state (``episode.joint_mesh = "shell"``).
 * ``shell``/``shell_mesh``/``membrane``: thin-shell finite elements (Yeoh membrane energy,
   hinge bending, cavity pressure or volume control, sparse Newton) and the 2 x 2 membrane robot.
 * ``actuation``: pressure sequences (train and test families) through a valve lag; payloads.
@@ -14,6 +16,8 @@ MuJoCo-MJX style: frozen static models, separate states, ``step(model, state, in
 from softsense.sim.actuation import Actuation, ActuationConfig, actuation_sequence, load_actuation_config
 from softsense.sim.bellows import (BellowsLaws, BellowsSamples, bellows_end_frames, fit_bellows_laws,
                                    joint_chamber_meshes, laws_to_config)
+from softsense.sim.bellows_hifi import (ShellBellows, ShellBellowsState, make_shell_bellows,
+                                        shell_bellows_rest_state, shell_chamber_meshes)
 from softsense.sim.joint import (JointInputs, JointModel, JointRun, JointState, bellows_lengths, bellows_twists,
                                  joint_marker_positions, joint_rest_state, load_joint, run_joint_sequence,
                                  solve_equilibrium)
@@ -35,7 +39,8 @@ __all__ = [
     "JointInputs", "JointModel", "JointRun", "JointState", "joint_step", "joint_rest_state", "load_joint",
     "run_joint_sequence", "solve_equilibrium", "joint_marker_positions", "bellows_lengths", "bellows_twists",
     "BellowsLaws", "BellowsSamples", "fit_bellows_laws", "laws_to_config", "bellows_end_frames",
-    "joint_chamber_meshes",
+    "joint_chamber_meshes", "ShellBellows", "ShellBellowsState", "make_shell_bellows", "shell_bellows_rest_state",
+    "shell_chamber_meshes",
     # membrane
     "MembraneInputs", "MembraneModel", "MembraneState", "membrane_step", "load_membrane", "membrane_rest_state",
     "membrane_marker_positions", "membrane_frame_markers", "membrane_chamber_meshes", "membrane_volumes",
