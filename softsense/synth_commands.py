@@ -137,7 +137,7 @@ def run_simulate(args: argparse.Namespace) -> int:
         print(f"{r['path']}: {r['frames']} frames, {r['gaps']} marker gaps, "
               f"{r['nonconverged']} non-converged frames, {r['simulate_s']:.1f} s")
     print(f"{len(records)} episode(s), {robot_time:.1f} s robot time in {wall:.1f} s "
-          f"(real-time factor {robot_time / wall:.1f})")
+          f"(real-time factor {robot_time / wall:.3g})")
     return 0
 
 
