@@ -301,16 +301,46 @@ def _make_sim(models: _Models, ep: Mapping[str, Any]) -> Any:
     return _MembraneSim(models.mech)
 
 
-def _make_optics(models: _Models, sim: Any, ep: Mapping[str, Any]) -> tuple[Callable[[], np.ndarray], str, str | None]:
-    """A per-frame callable () -> (C,) lux for the simulator's current state, its mode, table key."""
-    mode = _optics_mode(models.kind, ep)
-    if mode == "table":
-        from softsense.synth_optics import OpticsTables
+class _Optics:
+    """Illuminance of the solved frames: ``record()`` after each solve, ``finish()`` at the end.
 
-        tables = OpticsTables.build(models.kind, models.mech, models.layout, actuation=models.actuation)
-        return (lambda: tables.lookup(sim.model, sim.state)), mode, tables.key
-    direct = _optics_fn(models.layout, sim)
-    return (lambda: direct(sim.meshes(), sim.poses())), mode, None
+    Direct mode ray-casts at ``record()``; table mode only stores the joint's reduced
+    coordinates and top pose there and looks all frames up in one vectorised call in
+    ``finish()`` (:meth:`~softsense.synth_optics.OpticsTables.lookup_pose_batch`; the same
+    values as per-frame lookups). The light does not feed back into the mechanics.
+    """
+
+    def __init__(self, models: _Models, sim: Any, ep: Mapping[str, Any]):
+        self.mode = _optics_mode(models.kind, ep)
+        self.sim = sim
+        self.key: str | None = None
+        self._rows: list = []
+        if self.mode == "table":
+            from softsense.synth_optics import OpticsTables
+
+            self.tables = OpticsTables.build(models.kind, models.mech, models.layout, actuation=models.actuation)
+            self.key = self.tables.key
+        else:
+            self._direct = _optics_fn(models.layout, sim)
+
+    def record(self) -> None:
+        sim = self.sim
+        if self.mode == "table":
+            from softsense.sim.joint import bellows_twists
+
+            tw = bellows_twists(sim.model, sim.state)
+            self._rows.append((tw, sim.poses()["top"]))
+        else:
+            self._rows.append(self._direct(sim.meshes(), sim.poses()))
+
+    def finish(self) -> np.ndarray:
+        """(K, C) float64 lux, one row per recorded frame."""
+        if self.mode != "table":
+            return np.asarray(self._rows, dtype=np.float64)
+        tw = np.stack([r[0] for r in self._rows])
+        coords = np.stack([tw[:, :, 5], tw[:, :, 0], tw[:, :, 1]], axis=2)
+        twists = tw if self.tables.layout is not None else None  # as OpticsTables.lookup
+        return self.tables.lookup_pose_batch(coords, np.stack([r[1] for r in self._rows]), twists, self.sim.model)
 
 
 def _optics_fn(layout: Any, sim: Any) -> Callable[[list, dict], np.ndarray]:
@@ -440,7 +470,8 @@ def simulate_episode(robot: str = "joint", *, duration_s: float = 10.0, seed: in
     sim = _make_sim(models, ep)
     act = actuation_sequence(models.actuation, sim.n_chambers, duration_s, rate, s_act, sequence=sequence)
     T = len(act.times)
-    optics, mode, table_key = _make_optics(models, sim, ep) if ep["optics"] else (None, "off", None)
+    optics = _Optics(models, sim, ep) if ep["optics"] else None
+    mode, table_key = (optics.mode, optics.key) if optics is not None else ("off", None)
     solve_idx = _solve_frames(act.pressures, rate, _mechanics_rate(models.kind, ep),
                               float(ep["mechanics_max_change_kPa"]) * 1e3, float(ep["mechanics_max_deviation_kPa"]) * 1e3)
     n_markers = len(models.layout_names)
@@ -452,9 +483,11 @@ def simulate_episode(robot: str = "joint", *, duration_s: float = 10.0, seed: in
         conv_s[j] = sim.step(act.pressures[i], float(act.payload_kg[i]), act.force[i], act.force_point, dt)
         truth_s[j] = sim.markers()
         if optics is not None:
-            irr_s[j] = optics()
+            optics.record()
         if progress is not None and (j % 50 == 0 or j == len(solve_idx) - 1):
             progress(j + 1, len(solve_idx))
+    if optics is not None:
+        irr_s = optics.finish()
     truth, irr, converged = _to_frames(solve_idx, T, truth_s, irr_s, conv_s)
     n_bad = int((~converged).sum())
     if n_bad:

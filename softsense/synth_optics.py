@@ -297,21 +297,33 @@ def _corners(D: int) -> np.ndarray:
     return ((np.arange(2**D)[:, None] >> np.arange(D)[::-1]) & 1).astype(np.int64)  # (2^D, D)
 
 
-def _multilinear(pre: tuple, c: np.ndarray) -> np.ndarray:
+def _multilinear(pre: tuple, c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Multilinear interpolation of stacked tables, clamped to the box (as IrradianceTable.lookup
     with log=False). pre : (axes, flat (B, N, C), corner offsets (2^D,), corner mask (2^D, D));
-    c : (B, D) -> (B, C)."""
+    c : (B, D), row b in table b -> (values (B, C), lower cell index (B,))."""
+    return _multilinear_rows(pre, c, np.arange(len(c)))
+
+
+def _multilinear_batch(pre: tuple, c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_multilinear` for many frames: c (T, 3, D) -> values (T, 3, C), lower cells (T, 3)."""
+    T, B, D = c.shape
+    v, idx = _multilinear_rows(pre, c.reshape(T * B, D), np.tile(np.arange(B), T))
+    return v.reshape(T, B, -1), idx.reshape(T, B)
+
+
+def _multilinear_rows(pre: tuple, c: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Multilinear interpolation of table ``rows[n]`` of the stack at ``c[n]``: c (N, D), rows (N,)."""
     axes, flat, offsets, corners = pre
-    B = len(c)
-    idx = np.zeros(B, dtype=np.int64)
-    tt = np.empty((B, len(axes)))
+    N = len(c)
+    idx = np.zeros(N, dtype=np.int64)
+    tt = np.empty((N, len(axes)))
     for d, ax in enumerate(axes):
         x = np.minimum(np.maximum(c[:, d], ax[0]), ax[-1])
         i = np.minimum(np.maximum(np.searchsorted(ax, x, side="right") - 1, 0), len(ax) - 2)
         idx = idx * len(ax) + i
         tt[:, d] = (x - ax[i]) / (ax[i + 1] - ax[i])
-    w = np.where(corners[None], tt[:, None, :], 1.0 - tt[:, None, :]).prod(axis=2)  # (B, 2^D)
-    return np.einsum("bk,bkc->bc", w, flat[np.arange(B)[:, None], idx[:, None] + offsets[None]]), idx
+    w = np.where(corners[None], tt[:, None, :], 1.0 - tt[:, None, :]).prod(axis=2)  # (N, 2^D)
+    return np.einsum("bk,bkc->bc", w, flat[rows[:, None], idx[:, None] + offsets[None]]), idx
 
 
 # ----------------------------------------------------------------------------------------------
@@ -447,6 +459,59 @@ class OpticsTables:
         e = e * (s["led_i0"][:, :, None] * np.maximum(-(dd * p["qn"]).sum(axis=-1) / rd, 0.0) / rd2) * p["mask"]
         C, K, Q = s["rx_pts"].shape[:3]
         return e.sum(axis=1).reshape(C, K, Q) @ s["rx_w"]
+
+    def _unoccluded_fast_batch(self, top_poses: np.ndarray, chunk: int = 512) -> np.ndarray:
+        """:meth:`_unoccluded_fast` for many frames: top_poses (T, 4, 4) -> (T, 3, K) lux."""
+        p, s = self._logs, self.sensors
+        C, K, Q = s["rx_pts"].shape[:3]
+        m, w = s["led_m"], s["led_w"]
+        out = np.empty((len(top_poses), C, K))
+        for a in range(0, len(top_poses), chunk):
+            Tp = top_poses[a:a + chunk]
+            R, t = Tp[:, :3, :3], Tp[:, :3, 3]
+            lp = (np.einsum("tij,clj->tcli", R, s["led_pos"]) + t[:, None, None, :])[:, :, :, None, :]
+            ld = np.einsum("tij,clj->tcli", R, s["led_dir"])[:, :, :, None, :]
+            dd = p["qp"][None] - lp  # (T, C, L, KQ, 3)
+            rd2 = (dd * dd).sum(axis=-1)
+            rd = np.sqrt(rd2)
+            cos_t = np.minimum(np.maximum((dd * ld).sum(axis=-1) / rd, 0.0), 1.0)
+            e = w[None, :, :, 0, None] * cos_t ** m[None, :, :, 0, None]
+            for j in range(1, m.shape[2]):
+                e = e + w[None, :, :, j, None] * cos_t ** m[None, :, :, j, None]
+            e = e * (s["led_i0"][None, :, :, None] * np.maximum(-(dd * p["qn"][None]).sum(axis=-1) / rd, 0.0) / rd2)
+            e = e * p["mask"][None]
+            out[a:a + chunk] = e.sum(axis=2).reshape(len(Tp), C, K, Q) @ s["rx_w"]
+        return out
+
+    def lookup_pose_batch(self, coords: np.ndarray, top_poses: np.ndarray, twists: np.ndarray | None = None,
+                          mech_model: Any = None) -> np.ndarray:
+        """:meth:`lookup_pose` for T frames at once (vectorised; the same values).
+
+        coords : (T, 3, 3) bellows coordinates; top_poses : (T, 4, 4) float64 robot frame, m;
+        twists : (T, 3, 6) bellows twists or None; returns (T, C) float64 lux.
+        """
+        c = np.asarray(coords, dtype=np.float64)
+        Tp = np.asarray(top_poses, dtype=np.float64)
+        if c.ndim != 3 or c.shape[1:] != (3, 3) or Tp.shape != (len(c), 4, 4):
+            raise ConfigError(f"joint table batch needs coords (T, 3, 3) and poses (T, 4, 4), got {c.shape}, {Tp.shape}")
+        p = self._logs
+        p["model"] = mech_model if mech_model is not None else p.get("model")
+        K = p["K"]
+        if p["fast"]:
+            u = self._unoccluded_fast_batch(Tp)
+        else:
+            u = np.stack([unoccluded_direct(self.sensors, np.stack([T if b == "top" else np.eye(4) for b in self.bodies]))
+                          for T in Tp])
+        vis, cell = _multilinear_batch(p["vis"], c)
+        lind, _ = _multilinear_batch(p["ind"], c)
+        ind = np.maximum(np.exp(lind) - _FLOOR_LUX, 0.0)
+        e = u[:, :, :K] * np.maximum(vis, 0.0) + ind
+        p["stats"]["lookups"] += len(c)
+        if twists is not None:
+            tw = np.asarray(twists, dtype=np.float64)
+            for f, b in zip(*np.nonzero(p["mixed"][np.arange(3)[None, :], cell])):
+                e[f, b] = self._exact_direct(int(b), tw[f, b])[:K] + ind[f, b]
+        return e[:, self.sensors["rx_valid"][:, :K]]
 
     # ---------------------------------------------------------------- build / cache
     @staticmethod

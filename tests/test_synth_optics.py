@@ -204,3 +204,40 @@ def test_corner_states_use_exact_direct(joint, tables):
         # measured: <= 0.3 % (pure interpolation of the visibility step: up to ~13 %)
         np.testing.assert_allclose(tables.lookup(m, st), e.total, rtol=0.01)
     assert tables.stats["exact_direct"] > before
+
+
+def test_batched_lookup_equals_per_frame_lookup(joint, tables):
+    """simulate_episode looks the joint's light up for all solved frames at once; the batch
+    must give the per-frame values, including frames whose grid cell has occluded corners
+    (exact ray-cast fallback) and coordinates clamped outside the box."""
+    from softsense.sim.joint import bellows_twists
+
+    m = joint["model"]
+    sts = joint["states"]["train"] + joint["states"]["test"]
+    tw = np.stack([bellows_twists(m, s) for s in sts])
+    c = np.stack([joint_coordinates(m, s) for s in sts])
+    poses = np.stack([_top(s) for s in sts])
+    # make some frames land in cells with occluded corners and outside the box
+    mixed = np.argwhere(tables._logs["mixed"])
+    assert len(mixed)
+    c_extra, tw_extra = c[:3].copy(), tw[:3].copy()
+    c_extra[0, 1] = c_extra[0, 1] * 40.0  # far outside: clamped
+    axes = tables._logs["vis"][0]
+    b, lin = mixed[len(mixed) // 2]
+    cell = np.unravel_index(lin, [len(a) for a in axes])
+    c_extra[1, b] = [0.5 * (a[i] + a[i + 1]) for a, i in zip(axes, cell)]  # the middle of a mixed cell
+    tw_extra[1, b] = [c_extra[1, b, 1], c_extra[1, b, 2], 0.0, 0.0, 0.0, c_extra[1, b, 0]]
+    c = np.concatenate([c, c_extra])
+    poses = np.concatenate([poses, poses[:3]])
+    tw = np.concatenate([tw, tw_extra])
+    before = tables.stats["exact_direct"]
+    one = np.stack([tables.lookup_pose(c[i], poses[i], tw[i], m) for i in range(len(c))])
+    n_exact = tables.stats["exact_direct"] - before
+    assert n_exact >= 1
+    many = tables.lookup_pose_batch(c, poses, tw, m)
+    assert tables.stats["exact_direct"] - before == 2 * n_exact
+    np.testing.assert_allclose(many, one, rtol=1e-12, atol=0)
+    np.testing.assert_allclose(tables.lookup_pose_batch(c[:5], poses[:5]), np.stack(
+        [tables.lookup_pose(c[i], poses[i]) for i in range(5)]), rtol=1e-12, atol=0)
+    with pytest.raises(ConfigError):
+        tables.lookup_pose_batch(c[:, :2], poses)
