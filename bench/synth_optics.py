@@ -51,6 +51,7 @@ def _stats(look, ref, layout):
 
 def joint_case(args):
     from softsense.sim import joint as J
+    from softsense.sim.joint import bellows_twists
     from softsense.sim.actuation import actuation_sequence, load_actuation_config
     from softsense.sim.bellows import joint_chamber_meshes
 
@@ -76,7 +77,7 @@ def joint_case(args):
     rest = J.joint_rest_state(model)
     full = build_fast_optics(layout, joint_chamber_meshes(model, rest), {"top": _top(rest)})
     step = 20 if args.quick else 10
-    errors, t_look, t_dir, n_out = {}, [], [], 0
+    errors, t_look, t_dir, n_out, batch = {}, [], [], 0, []
     for k, seq in enumerate(("train", "test")):
         a = actuation_sequence(act, 3, args.duration, 100.0, 100 + k, sequence=seq)
         st, look, interp, ref = rest, [], [], []
@@ -89,6 +90,7 @@ def joint_case(args):
             look.append(tab.lookup(model, st))
             t_look.append(time.perf_counter() - t1)
             c = joint_coordinates(model, st)
+            batch.append((c, _top(st), bellows_twists(model, st)))
             n_out += int(tab.out_of_box(c).any())
             interp.append(tab.lookup_pose(c, _top(st)))
             t1 = time.perf_counter()
@@ -118,6 +120,14 @@ def joint_case(args):
     out["lookup_ms_per_frame"] = {"best": round(min(t_look) * 1e3, 3),
                                   "median": round(float(np.median(t_look)) * 1e3, 3),
                                   "mean": round(float(np.mean(t_look)) * 1e3, 3)}
+    # simulate_episode looks all solved frames up at once (OpticsTables.lookup_pose_batch)
+    cb, pb, tb = (np.stack([b[k] for b in batch]) for k in range(3))
+    t_b = []
+    for _ in range(5):
+        t1 = time.perf_counter()
+        tab.lookup_pose_batch(cb, pb, tb, model)
+        t_b.append((time.perf_counter() - t1) / len(cb))
+    out["batched_lookup_ms_per_frame"] = {"best": round(min(t_b) * 1e3, 4), "frames": len(cb)}
     out["direct_ms_per_frame"] = {"best": round(min(t_dir) * 1e3, 2), "median": round(float(np.median(t_dir)) * 1e3, 2)}
     return out
 
