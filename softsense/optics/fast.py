@@ -189,6 +189,19 @@ def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 BACKENDS = ("auto", "numba", "numpy")
+def _result(fo: FastOptics, direct: np.ndarray, diffuse: np.ndarray, specular: np.ndarray, timings: dict | None,
+            marks: tuple[float, float, float, float], n_rays: int, n_active: int) -> Irradiance:
+    """(C, K) terms -> Irradiance of the valid channels; fills ``timings`` from the time marks
+    (start, rebuild start, query start, gather start) when given."""
+    m = fo.rx_valid
+    out = Irradiance((direct + diffuse + specular)[m], direct[m], diffuse[m], specular[m])
+    if timings is not None:
+        t0, t1, t2, t3 = marks
+        timings.update(plan=t1 - t0, rebuild=t2 - t1, rays=t3 - t2, gather=time.perf_counter() - t3, n_rays=n_rays,
+                       n_samples=len(fo.s_face), n_active=n_active)
+    return out
+
+
 def _numba_kernels():
     """The module softsense.optics._fast_kernels, or None without numba (lazy: importing
     softsense does not import numba)."""
@@ -268,13 +281,7 @@ def _frame_numba(kn, fo: FastOptics, V: np.ndarray, Tb: np.ndarray, engine: str 
     direct, diffuse, specular = kn.gather(~occ, i_d, i_l, i_g, len(fo.rep_face), lp, gp, e_dir, ia, e_a, k_a, sp_a,
                                           n_a, fo.s_cham, fo.s_patch, fo.s_rho, fo.s_f0, fo.s_gloss, fo.rx_w,
                                           fo.rx_valid.shape[1], fo.n_gather)
-    m = fo.rx_valid
-    out = Irradiance((direct + diffuse + specular)[m], direct[m], diffuse[m], specular[m])
-    if timings is not None:
-        t4 = time.perf_counter()
-        timings.update(plan=t1 - t0, rebuild=t2 - t1, rays=t3 - t2, gather=t4 - t3, n_rays=len(org),
-                       n_samples=len(fo.s_face), n_active=len(ia))
-    return out
+    return _result(fo, direct, diffuse, specular, timings, (t0, t1, t2, t3), len(org), len(ia))
 
 
 def _frame_numpy(fo: FastOptics, V: np.ndarray, Tb: np.ndarray, engine: str | RayEngine, timings: dict | None,
@@ -399,10 +406,4 @@ def _frame_numpy(fo: FastOptics, V: np.ndarray, Tb: np.ndarray, engine: str | Ra
         s_g = (lob * (fres * el)[:, :, None]).sum(axis=1) * kv  # (A, KG)
         spec_g = np.bincount(gidx, weights=s_g.ravel(), minlength=C * KG)
         specular = (spec_g.reshape(C, K, G) * gw).sum(axis=2)
-    m = fo.rx_valid
-    out = Irradiance((direct + diffuse + specular)[m], direct[m], diffuse[m], specular[m])
-    if timings is not None:
-        t4_ = time.perf_counter()
-        timings.update(plan=t1_ - t0, rebuild=t2_ - t1_, rays=t3_ - t2_, gather=t4_ - t3_, n_rays=len(org),
-                       n_samples=len(fo.s_face), n_active=len(ia))
-    return out
+    return _result(fo, direct, diffuse, specular, timings, (t0, t1_, t2_, t3_), len(org), len(ia))
