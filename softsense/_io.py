@@ -1,4 +1,4 @@
-"""Small file helpers shared by the writers: atomic writes.
+"""Small I/O helpers: atomic writes for the writers, ``echo`` for the CLI commands' own output.
 
 A writer writes to a temporary file in the target's folder and renames it into place, so an
 interrupted write never leaves a half file under the final name.
@@ -8,11 +8,21 @@ from __future__ import annotations
 
 import contextlib
 import os
+import sys
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
-__all__ = ["atomic_path", "atomic_open"]
+__all__ = ["atomic_path", "atomic_open", "echo"]
+
+
+def echo(text: str = "", *, err: bool = False) -> None:
+    """Write one line of a command's result to stdout (``err``: stderr) and flush.
+
+    Only the ``run_*`` CLI handlers use it; library code reports through ``logging``."""
+    stream = sys.stderr if err else sys.stdout
+    stream.write(f"{text}\n")
+    stream.flush()
 
 
 @contextlib.contextmanager

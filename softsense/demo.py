@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from softsense import __version__
+from softsense._io import echo
 
 __all__ = ["DEMO_DEFAULTS", "configure", "run", "run_demo"]
 
@@ -143,8 +144,8 @@ def run(args: argparse.Namespace) -> int:
         if r not in DEMO_DEFAULTS:
             raise ConfigError(f"unknown robot {r!r} for the demo (expected joint, membrane)")
     summary = run_demo(args.out, seed=args.seed, robots=robots, scale=args.scale, workers=args.workers,
-                       say=lambda m: print(m, flush=True))
-    print(f"report: {summary['report']}  (total {summary['wall_s']} s)")
-    print(json.dumps({r: {m: {k: round(v["mean"], 3) for k, v in d["test"].items() if k != "fit_mm"}
+                       say=lambda m: echo(m))
+    echo(f"report: {summary['report']}  (total {summary['wall_s']} s)")
+    echo(json.dumps({r: {m: {k: round(v["mean"], 3) for k, v in d["test"].items() if k != "fit_mm"}
                           for m, d in s["models"].items()} for r, s in summary["robots"].items()}, indent=1))
     return 0

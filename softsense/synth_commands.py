@@ -19,6 +19,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
 
+from softsense._io import echo
 from softsense.errors import ConfigError
 
 __all__ = ["configure_simulate", "run_simulate", "simulate_to_files"]
@@ -134,9 +135,9 @@ def run_simulate(args: argparse.Namespace) -> int:
     wall = time.perf_counter() - t0
     robot_time = args.duration * args.episodes
     for r in records:
-        print(f"{r['path']}: {r['frames']} frames, {r['gaps']} marker gaps, "
+        echo(f"{r['path']}: {r['frames']} frames, {r['gaps']} marker gaps, "
               f"{r['nonconverged']} non-converged frames, {r['simulate_s']:.1f} s")
-    print(f"{len(records)} episode(s), {robot_time:.1f} s robot time in {wall:.1f} s "
+    echo(f"{len(records)} episode(s), {robot_time:.1f} s robot time in {wall:.1f} s "
           f"(real-time factor {robot_time / wall:.3g})")
     return 0
 

@@ -17,6 +17,7 @@ from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
+from softsense._io import echo
 from softsense.errors import ConfigError
 
 __all__ = [
@@ -140,8 +141,8 @@ def run_dataset(args: argparse.Namespace) -> int:
         sys.stdout.write(json.dumps(report.to_dict(), indent=1) + "\n")
     else:
         for line in report.lines():
-            print(line)
-        print(f"wrote {args.out}: {info.robot}, {info.target_type}"
+            echo(line)
+        echo(f"wrote {args.out}: {info.robot}, {info.target_type}"
               + (f" {info.grid[0]}x{info.grid[1]}" if info.target_type == "bezier" else "")
               + f", {len(info.channels)} channels x {info.window} samples")
     return 0
@@ -192,7 +193,7 @@ def run_train(args: argparse.Namespace) -> int:
     con = _console(stderr=False)
     for r in results:
         con.print(_summary_table(r, f"{args.model} on the {r.split} split ({r.n_frames} frames)"))
-    print(f"wrote {out}")
+    echo(f"wrote {out}")
     return 0
 
 
@@ -221,7 +222,7 @@ def run_evaluate(args: argparse.Namespace) -> int:
         _console(stderr=False).print(_summary_table(r, f"{r.label} ({r.robot}) on the {r.split} split, "
                                                        f"{r.n_frames} frames"))
         if args.out:
-            print(f"wrote {args.out}")
+            echo(f"wrote {args.out}")
     return 0
 
 
@@ -238,7 +239,7 @@ def run_report(args: argparse.Namespace) -> int:
     from softsense.learn.report import write_report
 
     md = write_report(args.results, args.out, title=args.title, config={"results": list(args.results)})
-    print(f"wrote {md}")
+    echo(f"wrote {md}")
     return 0
 
 
@@ -332,8 +333,8 @@ def run_study(args: argparse.Namespace) -> int:
     md = studies.write_study(st, args.out)
     from softsense.learn.report import markdown_table
 
-    print(markdown_table(st.columns, [[r.get(c) for c in st.columns] for r in st.rows]))
-    print(f"wrote {md}")
+    echo(markdown_table(st.columns, [[r.get(c) for c in st.columns] for r in st.rows]))
+    echo(f"wrote {md}")
     return 0
 
 
@@ -416,5 +417,5 @@ def run_finetune(args: argparse.Namespace) -> int:
         con.print(_summary_table(before, f"pre-trained model on the test split ({before.n_frames} frames)"))
     for r in results:
         con.print(_summary_table(r, f"fine-tuned ({args.strategy}, {idx.size} frames) on the {r.split} split"))
-    print(f"wrote {args.out}")
+    echo(f"wrote {args.out}")
     return 0

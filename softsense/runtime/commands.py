@@ -15,6 +15,7 @@ import sys
 import threading
 import time
 
+from softsense._io import echo
 from softsense.errors import ConfigError, SoftsenseError
 
 __all__ = ["configure_device", "run_device", "configure_live", "run_live", "main"]
@@ -23,7 +24,7 @@ log = logging.getLogger(__name__)
 
 
 def _say(msg: str) -> None:
-    print(msg, flush=True)
+    echo(msg)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -264,7 +265,7 @@ def main(argv: list[str] | None = None) -> int:
 
     args = list(sys.argv[1:] if argv is None else argv)
     if not args or args[0] not in ("device", "live"):
-        print("usage: python -m softsense.runtime.commands device|live ...", file=sys.stderr)
+        echo("usage: python -m softsense.runtime.commands device|live ...", err=True)
         return 2
     return cli_main(args)
 

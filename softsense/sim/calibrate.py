@@ -57,6 +57,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from softsense._io import echo
 from softsense.errors import ConfigError, FitError
 from softsense.sim.bellows import (
     BellowsLaws,
@@ -680,20 +681,20 @@ def run_calibrate(args: argparse.Namespace) -> int:
     model = load_joint(args.robot, overrides={**over, "calibration": merged["calibration"]})
     current = laws_to_config(model.laws)
     res = calibrate_bellows(model)
-    print(f"shell bellows: {res.info['nodes']} nodes, {res.info['mesh']}, material {res.info['material_kPa']} kPa, "
+    echo(f"shell bellows: {res.info['nodes']} nodes, {res.info['mesh']}, material {res.info['material_kPa']} kPa, "
           f"{res.info['seconds']:.1f} s")
     areas = ", ".join(f"{v:.0f} at {k} kPa" for k, v in res.info["blocked_area_mm2"].items())
-    print(f"blocked-force A_eff: {areas} (mm^2); mean of the valley/crest circle areas "
+    echo(f"blocked-force A_eff: {areas} (mm^2); mean of the valley/crest circle areas "
           f"{res.info['mean_area_mm2']:.0f} mm^2")
-    print(f"{'[mechanics.laws]':<50}{'current':>14}{'calibrated':>14}")
+    echo(f"{'[mechanics.laws]':<50}{'current':>14}{'calibrated':>14}")
     for k, v in res.config_table.items():
-        print(f"{k:<50}{current[k]:>14.6g}{v:>14.6g}")
-    print(f"fit residuals: axial max {np.max(np.abs(res.residuals['axial_N'])):.3g} N "
+        echo(f"{k:<50}{current[k]:>14.6g}{v:>14.6g}")
+    echo(f"fit residuals: axial max {np.max(np.abs(res.residuals['axial_N'])):.3g} N "
           f"({100 * res.residuals['axial_rel']:.1f} % of max), bending max "
           f"{np.max(np.abs(res.residuals['bend_Nm'])) * 1e3:.3g} N mm ({100 * res.residuals['bend_rel']:.1f} %)")
     if args.out:
         prov = provenance(tool="softsense calibrate", config=model.config, robot=str(args.robot), sets=list(args.sets),
                           calibration=res.info, samples={k: np.asarray(v).tolist() for k, v in res.samples._asdict().items()})
         _write_table(Path(args.out), res.config_table, prov)
-        print(f"wrote {args.out}")
+        echo(f"wrote {args.out}")
     return 0
