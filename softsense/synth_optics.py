@@ -297,15 +297,10 @@ def _corners(D: int) -> np.ndarray:
     return ((np.arange(2**D)[:, None] >> np.arange(D)[::-1]) & 1).astype(np.int64)  # (2^D, D)
 
 
-def _multilinear(pre: tuple, c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Multilinear interpolation of stacked tables, clamped to the box (as IrradianceTable.lookup
-    with log=False). pre : (axes, flat (B, N, C), corner offsets (2^D,), corner mask (2^D, D));
-    c : (B, D), row b in table b -> (values (B, C), lower cell index (B,))."""
-    return _multilinear_rows(pre, c, np.arange(len(c)))
-
-
 def _multilinear_batch(pre: tuple, c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`_multilinear` for many frames: c (T, 3, D) -> values (T, 3, C), lower cells (T, 3)."""
+    """Multilinear interpolation of the three bellows' stacked tables, clamped to the box (as
+    IrradianceTable.lookup with log=False): pre : (axes, flat (3, N, C), corner offsets (2^D,),
+    corner mask (2^D, D)); c (T, 3, D) -> values (T, 3, C), lower cell indices (T, 3)."""
     T, B, D = c.shape
     v, idx = _multilinear_rows(pre, c.reshape(T * B, D), np.tile(np.arange(B), T))
     return v.reshape(T, B, -1), idx.reshape(T, B)
@@ -444,24 +439,10 @@ class OpticsTables:
 
     def _unoccluded_fast(self, top_pose: np.ndarray) -> np.ndarray:
         """unoccluded_direct for LEDs on the top frame and LDRs on fixed bodies: (3, K) lux."""
-        p, s = self._logs, self.sensors
-        R, t = top_pose[:3, :3], top_pose[:3, 3]
-        lp = (s["led_pos"] @ R.T + t)[:, :, None, :]  # (C, L, 1, 3)
-        ld = (s["led_dir"] @ R.T)[:, :, None, :]
-        dd = p["qp"] - lp  # (C, L, KQ, 3)
-        rd2 = (dd * dd).sum(axis=-1)
-        rd = np.sqrt(rd2)
-        cos_t = np.minimum(np.maximum((dd * ld).sum(axis=-1) / rd, 0.0), 1.0)
-        m, w = s["led_m"], s["led_w"]
-        e = w[:, :, 0, None] * cos_t ** m[:, :, 0, None]
-        for j in range(1, m.shape[2]):
-            e = e + w[:, :, j, None] * cos_t ** m[:, :, j, None]
-        e = e * (s["led_i0"][:, :, None] * np.maximum(-(dd * p["qn"]).sum(axis=-1) / rd, 0.0) / rd2) * p["mask"]
-        C, K, Q = s["rx_pts"].shape[:3]
-        return e.sum(axis=1).reshape(C, K, Q) @ s["rx_w"]
+        return self._unoccluded_fast_batch(np.asarray(top_pose, dtype=np.float64)[None])[0]
 
     def _unoccluded_fast_batch(self, top_poses: np.ndarray, chunk: int = 512) -> np.ndarray:
-        """:meth:`_unoccluded_fast` for many frames: top_poses (T, 4, 4) -> (T, 3, K) lux."""
+        """:meth:`_unoccluded_fast` for T frames: top_poses (T, 4, 4) -> (T, 3, K) lux (in chunks)."""
         p, s = self._logs, self.sensors
         C, K, Q = s["rx_pts"].shape[:3]
         m, w = s["led_m"], s["led_w"]
@@ -485,7 +466,7 @@ class OpticsTables:
 
     def lookup_pose_batch(self, coords: np.ndarray, top_poses: np.ndarray, twists: np.ndarray | None = None,
                           mech_model: Any = None) -> np.ndarray:
-        """:meth:`lookup_pose` for T frames at once (vectorised; the same values).
+        """:meth:`lookup_pose` for T frames at once (vectorised; lookup_pose is this with T = 1).
 
         coords : (T, 3, 3) bellows coordinates; top_poses : (T, 4, 4) float64 robot frame, m;
         twists : (T, 3, 6) bellows twists or None; returns (T, C) float64 lux.
@@ -683,27 +664,11 @@ class OpticsTables:
         rays gets its direct term ray-cast exactly (one-bellows scene) instead of interpolated;
         without them the visibility is always interpolated.
         """
-        self._logs["model"] = mech_model if mech_model is not None else self._logs.get("model")
         c = np.asarray(coords, dtype=np.float64)
         if c.shape != (3, 3):
             raise ConfigError(f"joint table coordinates must be (3, 3), got {c.shape}")
-        T = np.asarray(top_pose, dtype=np.float64)
-        p = self._logs
-        if p["fast"]:
-            u = self._unoccluded_fast(T)
-        else:
-            Tb = np.stack([T if b == "top" else np.eye(4) for b in self.bodies])
-            u = unoccluded_direct(self.sensors, Tb)
-        K = p["K"]
-        vis, cell = _multilinear(p["vis"], c)
-        lind, _ = _multilinear(p["ind"], c)
-        ind = np.maximum(np.exp(lind) - _FLOOR_LUX, 0.0)
-        e = u[:, :K] * np.maximum(vis, 0.0) + ind
-        p["stats"]["lookups"] += 1
-        if twists is not None:
-            for b in np.flatnonzero(p["mixed"][np.arange(3), cell]):
-                e[b] = self._exact_direct(int(b), twists[b])[:K] + ind[b]
-        return e[self.sensors["rx_valid"][:, :K]]
+        tw = None if twists is None else np.asarray(twists, dtype=np.float64)[None]
+        return self.lookup_pose_batch(c[None], np.asarray(top_pose, dtype=np.float64)[None], tw, mech_model)[0]
 
     def lookup(self, mech_model: Any, state: Any) -> np.ndarray:
         """(C,) float64 lux at the LDR faces (layout channel order) for a JointState.
