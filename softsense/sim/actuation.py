@@ -32,9 +32,8 @@ from collections.abc import Mapping
 from typing import Any, NamedTuple
 
 import numpy as np
-from scipy.interpolate import PchipInterpolator
-from scipy.signal import lfilter
 
+from softsense._numerics import first_order_filter, pchip
 from softsense.errors import ConfigError
 
 __all__ = ["ActuationConfig", "Actuation", "actuation_config", "PressureSensorConfig", "pressure_sensor_config",
@@ -205,7 +204,7 @@ def first_order_lag(command: np.ndarray, rate_hz: float, time_constant: float, i
         return u.copy()
     a = 1.0 - np.exp(-1.0 / (rate_hz * time_constant))
     y0 = np.broadcast_to(np.asarray(initial, dtype=np.float64), u.shape[1:])
-    dev = lfilter([0.0, a], [1.0, -(1.0 - a)], u - y0, axis=0)
+    dev, _ = first_order_filter(0.0, a, 1.0 - a, u - y0)
     return dev + y0
 
 
@@ -224,7 +223,7 @@ def _pattern(rng: np.random.Generator, family: str, t: np.ndarray, cfg: Actuatio
         vals = rng.uniform(lo, hi, len(knots))
         if len(knots) < 2:
             return np.full(len(t), vals[0])
-        return PchipInterpolator(np.array(knots), vals)(t)
+        return pchip(np.array(knots), vals, t)
     if family == "steps":
         out = np.empty(len(t))
         start = 0.0
