@@ -3,9 +3,11 @@
 Prints one JSON object with, for ``this`` tree and for ``--baseline`` (a git revision, checked
 out with ``git archive`` into a temporary folder and run from there with the same interpreter):
 
-* ``startup``: wall seconds of a fresh ``softsense --help`` (best of 5), and the imports that
-  ``softsense simulate joint --duration 0.1`` pays before its first work (``python -X importtime``,
-  sum of the top-level imports: everything loaded on the way to the simulation);
+* ``startup``: wall seconds of a fresh ``softsense --help`` (best of 5); the imports that
+  ``softsense simulate joint --duration 0.1`` pays on its way (``python -X importtime``, sum of
+  the top-level imports, also those made lazily at first use); that process's wall time on the
+  first run after install (empty caches: numba compiles its kernels, the optics tables are built)
+  and on a second run (warm caches);
 * ``simulate``: single-process real-time factor (robot seconds / wall seconds of the whole
   ``softsense simulate ROBOT --duration S`` process: start-up, mechanics, optics, electronics,
   virtual Vicon, writing the Nexus CSV) for 60 s and 300 s joint episodes and a 30 s membrane
@@ -83,16 +85,19 @@ def startup(tree: Path, env: dict[str, str], work: Path) -> dict:
         if p.returncode:
             return _fail(p)
         help_s.append(dt)
-    out = work / "startup"
-    dt, p = _run([sys.executable, "-X", "importtime", "-m", "softsense.cli", "simulate", "joint",
-                  "--duration", "0.1", "--seed", "1", "--out", str(out)], env, work)
+    cmd = ["-m", "softsense.cli", "simulate", "joint", "--duration", "0.1", "--seed", "1"]
+    # first run: this tree's caches are empty (numba compiles every kernel, optics tables are built)
+    cold, p = _run([sys.executable, *cmd, "--out", str(work / "startup_cold")], env, work)
+    if p.returncode:
+        return {"help_s": round(min(help_s), 3), **_fail(p)}
+    dt, p = _run([sys.executable, "-X", "importtime", *cmd, "--out", str(work / "startup")], env, work)
     if p.returncode:
         return {"help_s": round(min(help_s), 3), **_fail(p)}
     top = [m for m in re.finditer(r"import time:\s+(\d+) \|\s+(\d+) \| (\S.*)$", p.stderr, re.M)]
     imports_us = sum(int(m.group(2)) for m in top)
     heavy = sorted(((int(m.group(2)), m.group(3).strip()) for m in top), reverse=True)[:5]
     return {"help_s": round(min(help_s), 3), "simulate_imports_s": round(imports_us / 1e6, 3),
-            "simulate_0.1s_process_s": round(dt, 2),
+            "simulate_0.1s_first_run_s": round(cold, 2), "simulate_0.1s_warm_s": round(dt, 2),
             "heaviest_top_level_imports_s": {name: round(us / 1e6, 3) for us, name in heavy}}
 
 
