@@ -122,3 +122,123 @@ def format_rows(fc, d, e, st, neg, p, nl, pool, pool_off, out):
                     pos += 1
                 pos = _put_uint(out, pos, ax, scratch)
     return pos
+
+
+@_jit
+def _pow10(k):
+    p = 1.0
+    for _ in range(k):
+        p *= 10.0  # exact for k <= 22
+    return p
+
+
+@_jit
+def _is_ws(b):
+    return b == 32 or (9 <= b <= 13) or (28 <= b <= 31)
+
+
+@_jit
+def parse_rows(buf, starts, ends, ncols, out, status):
+    """Parse the rows ``buf[starts[r]:ends[r]]`` as ``ncols`` comma-separated cells into ``out``.
+
+    buf uint8 (the file's bytes); starts, ends (n,) int64; out (n, ncols) float64 (written);
+    status (n, ncols) int8 (written): 0 parsed (a number, or NaN for an empty cell), 1 left to
+    Python (its ``float``: non-ASCII bytes, more than 19 significant digits, exponents beyond
+    Clinger's exact range, words such as ``nan``/``inf``, anything unusual), 2 a cell after the
+    ``ncols``-th that is not empty (reported in column 0 of ``status`` as 3).
+
+    A number ``[+-]digits[.digits][(e|E)[+-]digits]`` with at most 15 significant digits and a
+    power of ten within +-22 is converted with one correctly rounded multiplication or division
+    (Clinger, PLDI 1990: both operands exact), so the result equals ``float(cell)``.
+    """
+    n = starts.shape[0]
+    for r in range(n):
+        pos = starts[r]
+        end = ends[r]
+        col = 0
+        while True:
+            # one cell: [pos, q)
+            q = pos
+            while q < end and buf[q] != 44:
+                q += 1
+            a = pos
+            b = q
+            while a < b and _is_ws(buf[a]):
+                a += 1
+            while b > a and _is_ws(buf[b - 1]):
+                b -= 1
+            if col >= ncols:
+                if b > a:
+                    status[r, 0] = 3
+                    break
+            elif b == a:
+                out[r, col] = np.nan
+                status[r, col] = 0
+            else:
+                st = 1
+                i = a
+                neg = False
+                if buf[i] == 43 or buf[i] == 45:
+                    neg = buf[i] == 45
+                    i += 1
+                m = np.uint64(0)
+                nd = 0
+                e10 = 0
+                seen = 0
+                ok = True
+                while i < b and 48 <= buf[i] <= 57:
+                    seen += 1
+                    if m != 0 or buf[i] != 48:
+                        if nd < 19:
+                            m = m * np.uint64(10) + np.uint64(buf[i] - 48)
+                            nd += 1
+                        else:
+                            ok = False
+                    i += 1
+                if i < b and buf[i] == 46:
+                    i += 1
+                    while i < b and 48 <= buf[i] <= 57:
+                        seen += 1
+                        if m != 0 or buf[i] != 48:
+                            if nd < 19:
+                                m = m * np.uint64(10) + np.uint64(buf[i] - 48)
+                                nd += 1
+                            else:
+                                ok = False
+                        e10 -= 1
+                        i += 1
+                if seen == 0:
+                    ok = False
+                if ok and i < b and (buf[i] == 101 or buf[i] == 69):
+                    i += 1
+                    eneg = False
+                    if i < b and (buf[i] == 43 or buf[i] == 45):
+                        eneg = buf[i] == 45
+                        i += 1
+                    ex = 0
+                    ne = 0
+                    while i < b and 48 <= buf[i] <= 57:
+                        if ex < 100000:
+                            ex = ex * 10 + (buf[i] - 48)
+                        ne += 1
+                        i += 1
+                    if ne == 0:
+                        ok = False
+                    e10 += -ex if eneg else ex
+                if ok and i == b:
+                    if m == 0:
+                        out[r, col] = -0.0 if neg else 0.0
+                        st = 0
+                    elif nd <= 15 and -22 <= e10 <= 22:
+                        v = float(m)
+                        if e10 >= 0:
+                            v = v * _pow10(e10)
+                        else:
+                            v = v / _pow10(-e10)
+                        out[r, col] = -v if neg else v
+                        st = 0
+                status[r, col] = st
+            col += 1
+            if q >= end:
+                break
+            pos = q + 1

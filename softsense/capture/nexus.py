@@ -94,7 +94,7 @@ class _Lines:
 
     def __init__(self, raw: bytes, encoding: str, offset: int = 0):
         self.raw, self.encoding = raw, encoding
-        buf = np.frombuffer(raw, dtype=np.uint8)
+        self.buf = buf = np.frombuffer(raw, dtype=np.uint8)
         nl = np.flatnonzero(buf == 10)
         starts = np.concatenate([[offset], nl + 1]).astype(np.int64)
         ends = np.concatenate([nl, [len(raw)]]).astype(np.int64)
@@ -318,6 +318,12 @@ def _parse_block(path: Path, lines: _Lines, start: int, end: int, ncols: int, ti
         raise FormatError(path, f"{title}: {what} ({counts[r]} cells{above})", line=start + r + 1,
                           expected=f"{ncols} cells")
     wide = counts > ncols
+    if lines.encoding != "utf-8" or not np.any(lines._high_raw[start:end]):  # byte offsets = cells
+        from softsense._numba import kernel_module, numba_disabled
+
+        kern = None if numba_disabled() else kernel_module("softsense.capture._csv_kernels")
+        if kern is not None:
+            return _parse_block_kernel(kern, path, lines, start, end, ncols, title)
     out = np.empty((nrows, ncols), dtype=np.float64)
     step = max(1, min(_CHUNK, (1 << 23) // max(1, 8 * ncols)))  # ~8 MB of text per chunk
     for c0 in range(0, nrows, step):
@@ -342,6 +348,40 @@ def _parse_block(path: Path, lines: _Lines, start: int, end: int, ncols: int, ti
         except (ValueError, TypeError, OverflowError):
             arr = _slow_parse(path, chunk if chunk is not None else lines[start + c0:start + c1], start + c0, ncols)
         out[c0:c1] = arr
+    return out
+
+
+def _parse_block_kernel(kern, path: Path, lines: _Lines, start: int, end: int, ncols: int, title: str) -> np.ndarray:
+    """:func:`_parse_block` by the numba byte parser (``_csv_kernels.parse_rows``): the same
+    arrays and the same errors, Python ``float`` only for the cells the kernel leaves to it."""
+    nrows = end - start
+    out = np.empty((nrows, ncols), dtype=np.float64)
+    status = np.zeros((nrows, ncols), dtype=np.int8)
+    step = max(1, (1 << 22) // max(1, ncols))  # rows per call: bounded status/out slices
+    for c0 in range(0, nrows, step):
+        c1 = min(nrows, c0 + step)
+        kern.parse_rows(lines.buf, lines.starts[start + c0:start + c1], lines.ends[start + c0:start + c1],
+                        ncols, out[c0:c1], status[c0:c1])
+    wide = np.flatnonzero(status[:, 0] == 3)
+    slow = np.argwhere(status == 1)
+    if wide.size and (not slow.size or wide[0] <= slow[0, 0]):
+        r = int(wide[0])
+        cells = lines[start + r].split(",")
+        raise FormatError(path, f"{title}: mismatched column count ({len(cells)} cells, extra cells not empty)",
+                          line=start + r + 1, expected=f"{ncols} cells")
+    for r, c in slow:
+        r, c = int(r), int(c)
+        if wide.size and r >= wide[0]:
+            r = int(wide[0])
+            cells = lines[start + r].split(",")
+            raise FormatError(path, f"{title}: mismatched column count ({len(cells)} cells, extra cells not empty)",
+                              line=start + r + 1, expected=f"{ncols} cells")
+        cell = lines[start + r].split(",")[c].strip()  # str.strip: also non-ASCII white space
+        try:
+            out[r, c] = float(cell) if cell else np.nan
+        except ValueError:
+            raise FormatError(path, f"non-numeric cell {cell[:30]!r} in column {c + 1}", line=start + r + 1,
+                              expected="a number or an empty cell") from None
     return out
 
 

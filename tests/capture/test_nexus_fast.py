@@ -78,3 +78,47 @@ def test_lines_match_str_split(parts):
     assert lines.blank.tolist() == [_is_blank(ln) for ln in ref]
     if ref:
         assert lines.text(0, len(ref)) == "\n".join(ref)
+
+
+# --- the numba byte parser of data blocks against the per-cell Python reference -------------
+
+_CELL = (st.floats(allow_nan=False, allow_infinity=False).map(repr)
+         | st.floats(allow_nan=True, allow_infinity=True).map(lambda x: "%.9g" % x)
+         | st.sampled_from(["", " ", "  1.5 ", "-0", "+3", ".5", "5.", "0.000123", "1e5", "1E-5", "-2.5e+3",
+                            "007", "1e22", "1e23", "123456789012345", "1234567890123456", "12345678901234567890123",
+                            "9007199254740993", "1e-400", "1e400", "nan", "inf", "-Infinity", "\t2\t"])
+         | st.tuples(st.integers(0, 10**17), st.integers(0, 10**6), st.integers(-30, 30)).map(
+             lambda t: f"{t[0]}.{t[1]:06d}e{t[2]}"))
+
+
+def _parse_both(rows: list[list[str]], ncols: int):
+    from softsense.capture.nexus import _parse_block, _slow_parse
+
+    text = "\n".join(",".join(r) for r in rows) + "\n"
+    lines = _Lines(text.encode("ascii"), "ascii")
+    from pathlib import Path
+
+    fast = _parse_block(Path("x.csv"), lines, 0, len(lines), ncols, "Devices")
+    ref = _slow_parse(Path("x.csv"), lines[0:len(lines)], 0, ncols)
+    return fast, ref
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.integers(1, 5).flatmap(lambda c: st.lists(st.lists(_CELL, min_size=c, max_size=c), min_size=1, max_size=8)))
+def test_parse_block_equals_python_float(rows):
+    fast, ref = _parse_both(rows, len(rows[0]))
+    np.testing.assert_array_equal(np.signbit(fast), np.signbit(ref))
+    np.testing.assert_array_equal(fast, ref)  # NaN == NaN for assert_array_equal
+
+
+def test_parse_block_errors_name_line_and_column():
+    from softsense.errors import FormatError
+
+    with pytest.raises(FormatError, match="non-numeric cell 'abc' in column 2") as e:
+        _parse_both([["1", "2"], ["3", "abc"]], 2)
+    assert e.value.line == 2
+    with pytest.raises(FormatError, match="extra cells not empty") as e:
+        _parse_both([["1", "2"], ["3", "4", "5"]], 2)
+    assert e.value.line == 2
+    fast, _ = _parse_both([["1", "2", "", " "]], 2)  # empty extra cells are padding
+    np.testing.assert_array_equal(fast, [[1.0, 2.0]])
