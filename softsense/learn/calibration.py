@@ -26,7 +26,10 @@ least squares between the two recordings' quantiles.
 Counts outside (0.5, N - 0.5) are clipped before the log (a saturated channel carries no
 calibration information). The transform is elementwise and monotone; it is applied to raw
 count windows before any model (``CalibratedModel``), so a calibrated model directory records
-it in its info (``input_calibration``) rather than folding it into the linear normalisation.
+it in model.json (``input_calibration``, :mod:`softsense.modelfile.calibration`, which holds the
+transform itself: numpy only, shared with the runtime) rather than folding it into the linear
+normalisation. ``softsense calibrate-input`` writes such a directory
+(:mod:`softsense.learn.calibrate_commands`).
 """
 
 from __future__ import annotations
@@ -38,23 +41,16 @@ from typing import Any
 import numpy as np
 
 from softsense.errors import ConfigError, LayoutMismatchError
+from softsense.modelfile.calibration import (
+    DEFAULT_FULL_SCALE,
+    InputCalibration,
+    calibrate_counts,
+    calibration_from_record,
+    counts_to_u,
+    u_to_counts,
+)
 
-__all__ = ["counts_to_u", "u_to_counts", "LogRCalibration", "rest_levels", "CalibratedModel"]
-
-#: counts at the ADC reference (10-bit ADC: c = 1024 V / Vref)
-DEFAULT_FULL_SCALE = 1024.0
-
-
-def counts_to_u(c: np.ndarray, full_scale: float = DEFAULT_FULL_SCALE) -> np.ndarray:
-    """Counts (any shape, float) -> ``u = ln(N / c - 1) = ln(R_ldr / R_fixed)``, dimensionless.
-    Counts are clipped to [0.5, N - 0.5]."""
-    c = np.clip(np.asarray(c, dtype=np.float64), 0.5, full_scale - 0.5)
-    return np.log(full_scale / c - 1.0)
-
-
-def u_to_counts(u: np.ndarray, full_scale: float = DEFAULT_FULL_SCALE) -> np.ndarray:
-    """Inverse of :func:`counts_to_u`: ``c = N / (1 + exp(u))`` (float64 counts)."""
-    return full_scale / (1.0 + np.exp(np.asarray(u, dtype=np.float64)))
+__all__ = ["counts_to_u", "u_to_counts", "LogRCalibration", "rest_levels", "CalibratedModel", "DEFAULT_FULL_SCALE"]
 
 
 def rest_levels(counts: np.ndarray) -> np.ndarray:
@@ -134,13 +130,30 @@ class LogRCalibration:
         return LogRCalibration(tuple(channels), tuple(g), tuple(o), (0.0,) * n, float(full_scale), "guided")
 
     def transform(self, X: np.ndarray) -> np.ndarray:
-        """Calibrate raw counts: X (..., C) counts -> (..., C) float32 calibrated counts."""
+        """Calibrate raw counts: X (..., C) counts -> (..., C) float32 calibrated counts (the
+        transform of :func:`softsense.modelfile.calibration.calibrate_counts`, the one every
+        inference path of a model directory applies)."""
         X = np.asarray(X)
         if X.shape[-1] != len(self.channels):
             raise LayoutMismatchError(f"calibration of {len(self.channels)} channels applied to {X.shape[-1]}")
-        u = counts_to_u(X, self.full_scale)
         g, o, p = (np.asarray(v, np.float64) for v in (self.gain, self.offset, self.pivot))
-        return u_to_counts(g * (u - p) + p + o, self.full_scale).astype(np.float32)
+        return calibrate_counts(X, g, o, p, self.full_scale).astype(np.float32)
+
+    def with_identity(self, channels: Sequence[str]) -> "LogRCalibration":
+        """This calibration with ``channels`` reset to gain 1, offset 0, pivot 0 (e.g. channels
+        saturated at rest, which carry no calibration information)."""
+        drop = set(channels)
+        g = tuple(1.0 if c in drop else v for c, v in zip(self.channels, self.gain))
+        o = tuple(0.0 if c in drop else v for c, v in zip(self.channels, self.offset))
+        p = tuple(0.0 if c in drop else v for c, v in zip(self.channels, self.pivot))
+        return LogRCalibration(self.channels, g, o, p, self.full_scale, self.method)
+
+    def to_record(self, *, uncalibrated: Sequence[str] = (), source: Mapping[str, Any] | None = None) -> dict[str, Any]:
+        """The checked ``input_calibration`` record of a model directory (model.json)."""
+        rec = InputCalibration(self.channels, self.gain, self.offset, self.pivot, self.full_scale, self.method,
+                               tuple(uncalibrated), dict(source or {})).to_record()
+        calibration_from_record(rec, self.channels)
+        return rec
 
     def to_dict(self) -> dict[str, Any]:
         return {"method": self.method, "channels": list(self.channels), "gain": list(self.gain),
@@ -159,16 +172,30 @@ class LogRCalibration:
 
 class CalibratedModel:
     """A fitted estimator behind an input calibration: ``predict(X) = est.predict(cal(X))``.
-    X : (N, W, C) raw counts of the new build."""
+    X : (N, W, C) raw counts of the new build.
 
-    def __init__(self, estimator: Any, calibration: LogRCalibration):
+    record : the model directory's ``input_calibration`` record (with its ``source`` and
+    ``uncalibrated`` fields) when loaded from one; :meth:`record` rebuilds it otherwise.
+    Attributes of the inner estimator (``spec_``, ``net_``, ``input_mean_`` ...) are read
+    through; :func:`softsense.learn.finetune.finetune` trains the inner estimator on calibrated
+    windows and returns a ``CalibratedModel`` with the same calibration.
+    """
+
+    def __init__(self, estimator: Any, calibration: LogRCalibration, record: Mapping[str, Any] | None = None):
         self.estimator = estimator
         self.calibration = calibration
+        self._record = dict(record) if record is not None else None
 
     def __getattr__(self, name: str) -> Any:  # spec_, window_, model_type ... of the inner model
-        if name in ("estimator", "calibration"):
+        if name in ("estimator", "calibration", "_record"):
             raise AttributeError(name)
         return getattr(self.estimator, name)
+
+    def record(self) -> dict[str, Any]:
+        """The ``input_calibration`` record to store with this model."""
+        if self._record is not None:
+            return calibration_from_record(self._record, self.calibration.channels).to_record()
+        return self.calibration.to_record()
 
     def predict(self, X: np.ndarray, **kw: Any) -> np.ndarray:
         return self.estimator.predict(self.calibration.transform(X), **kw)

@@ -191,7 +191,10 @@ def finetune(estimator: Any, X: np.ndarray, Y: np.ndarray, *, strategy: str = "a
 
     Parameters
     ----------
-    estimator : a fitted ``LSTMModel`` / ``FNNModel`` (pre-trained)
+    estimator : a fitted ``LSTMModel`` / ``FNNModel`` (pre-trained), or a
+        :class:`~softsense.learn.calibration.CalibratedModel` around one (a model directory with
+        an ``input_calibration``): then the net is trained on calibrated windows and the result
+        is a ``CalibratedModel`` with the same calibration
     X : (N, W, C) float32 raw sensor windows of the new robot, the model's channel order
     Y : (N, D) float64 captured targets, SI
     strategy : one of :data:`STRATEGIES` (see the module doc)
@@ -220,8 +223,21 @@ def finetune(estimator: Any, X: np.ndarray, Y: np.ndarray, *, strategy: str = "a
     """
     import torch
 
+    from softsense.learn.calibration import CalibratedModel
     from softsense.learn.training import train_net
 
+    if isinstance(estimator, CalibratedModel):
+        # a calibrated model (model directory with input_calibration): the net sees calibrated
+        # windows, in fine-tuning as in prediction; the result keeps the same calibration
+        cal = estimator.calibration
+        X = cal.transform(X)
+        if X_val is not None and len(X_val):
+            X_val = cal.transform(X_val)
+        inner, summary = finetune(estimator.estimator, X, Y, strategy=strategy, epochs=epochs, lr=lr,
+                                  batch_size=batch_size, patience=patience, seed=seed, X_val=X_val, Y_val=Y_val,
+                                  min_steps=min_steps, progress=progress, checkpoint_dir=checkpoint_dir,
+                                  resume=resume)
+        return CalibratedModel(inner, cal, record=estimator.record()), summary
     if strategy not in STRATEGIES:
         raise ConfigError(f"unknown fine-tuning strategy {strategy!r} (expected one of {', '.join(STRATEGIES)})")
     if not hasattr(estimator, "net_"):

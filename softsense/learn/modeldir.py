@@ -281,15 +281,24 @@ def save_model(est, directory: str | Path, *, info: Mapping[str, Any], onnx: str
         ``sensor_rate``, ``marker_rate`` (Hz) required; ``channel_units`` (default "counts"),
         ``layout_id``, ``window``/``target_type``/``grid``/``target_names`` (checked against the
         model when given), ``training`` (merged into the model's training info), ``metrics``,
-        ``config``, ``tool`` and ``provenance`` (extra provenance fields) optional. The HDF5
+        ``config``, ``tool`` and ``provenance`` (extra provenance fields) optional;
+        ``input_calibration`` (a record, kept) optional. A
+        :class:`softsense.learn.calibration.CalibratedModel` is saved as its inner estimator
+        plus its calibration record. The HDF5
         dataset's root attributes (decoded from JSON) fit here directly.
     onnx : exporter of model.onnx for lstm/fnn (``"graph"`` or ``"torch"``, see
         :func:`export_onnx`), or None for no model.onnx; skipped when ``onnx`` is not installed
 
     Returns the directory path.
     """
+    from softsense.learn.calibration import CalibratedModel
+
     est._check_fitted()
     meta = _build_info(est, info)
+    if isinstance(est, CalibratedModel):  # the record of the calibration the estimator predicts through
+        meta["input_calibration"] = est.record()
+    elif info.get("input_calibration") is not None:
+        meta["input_calibration"] = dict(info["input_calibration"])
     meta = json.loads(to_json(meta))
     arrays = _torch_arrays(est) if _is_torch(est) else dict(est.arrays_)
     writer = _onnx_writer(est, onnx)
@@ -317,6 +326,8 @@ def load_model(directory: str | Path):
 
     Every file is checked first (:func:`softsense.modelfile.read_model`: FormatError naming the
     file and what was expected). The returned estimator carries ``model_info_`` (the model.json dict).
+    A directory with an ``input_calibration`` record loads as a
+    :class:`softsense.learn.calibration.CalibratedModel` around the estimator (raw counts in).
     """
     directory = Path(directory)
     mf = _fmt.read_model(directory)
@@ -353,6 +364,12 @@ def load_model(directory: str | Path):
     else:
         est.arrays_ = mf.arrays
     est.model_info_ = info
+    cal = mf.calibration
+    if cal is not None:  # predict through the directory's input calibration, as every inference path does
+        from softsense.learn.calibration import CalibratedModel, LogRCalibration
+
+        rec = cal.to_record()
+        return CalibratedModel(est, LogRCalibration.from_dict(rec), record=rec)
     return est
 
 

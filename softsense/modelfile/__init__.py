@@ -10,8 +10,17 @@
   its one-shot function of the same name is ``softsense.modelfile.numpy_forward.numpy_forward``).
 * :mod:`softsense.modelfile.onnx_backend`: ONNX graphs of lstm/fnn and the ONNX Runtime predictor.
 * :mod:`softsense.modelfile.backends`: :func:`make_backend` ("auto" | "numpy" | "onnx").
+* :mod:`softsense.modelfile.calibration`: the optional ``input_calibration`` record (per-channel
+  gain/offset in log-resistance units) and its elementwise transform, applied by every path.
 """
 
+from softsense.modelfile.calibration import (
+    CalibratedPredictor,
+    InputCalibration,
+    calibrate_counts,
+    calibration_from_record,
+    calibration_of,
+)
 from softsense.modelfile.backends import BACKENDS, Backend, make_backend, probe_windows
 from softsense.modelfile.format import (
     MODEL_FORMAT,
@@ -49,4 +58,5 @@ __all__ = [
     "check_compatible", "describe_layout", "sha256_file", "n_outputs",
     "predict_npz", "FNNForward", "LSTMForward", "make_numpy_forward", "make_predictor",
     "BACKENDS", "Backend", "make_backend", "probe_windows",
+    "InputCalibration", "CalibratedPredictor", "calibrate_counts", "calibration_from_record", "calibration_of",
 ]

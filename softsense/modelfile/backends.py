@@ -9,6 +9,9 @@
 * ``"auto"``: times both on single windows (after warm-up; the median of
   :data:`AUTO_CALLS` calls each) and keeps the faster; numpy when onnxruntime is not installed
   or the model type has no graph.
+
+A model with an ``input_calibration`` record (:mod:`softsense.modelfile.calibration`) has it
+applied in numpy in front of the chosen path (model.onnx is the uncalibrated network).
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ from typing import NamedTuple
 import numpy as np
 
 from softsense.errors import ConfigError, FormatError
+from softsense.modelfile.calibration import CalibratedPredictor
 from softsense.modelfile.format import TORCH_MODEL_TYPES, ModelFile
 from softsense.modelfile.numpy_forward import make_predictor as _numpy_predictor
 import softsense.modelfile.onnx_backend as onnx_backend
@@ -89,7 +93,21 @@ def _median_ms(fn, x: np.ndarray, calls: int) -> float:
 
 
 def make_backend(mf: ModelFile, backend: str = "auto", *, calls: int = AUTO_CALLS) -> Backend:
-    """The predictor of a checked model directory on ``backend`` ("auto", "numpy" or "onnx")."""
+    """The predictor of a checked model directory on ``backend`` ("auto", "numpy" or "onnx").
+
+    A directory with an ``input_calibration`` record gets it applied in front of either path
+    (:class:`~softsense.modelfile.calibration.CalibratedPredictor`: raw counts in, calibrated
+    counts into the network); the note then says so.
+    """
+    be = _make_backend(mf, backend, calls=calls)
+    cal = mf.calibration
+    if cal is None:
+        return be
+    fn = CalibratedPredictor(be.fn, cal)
+    return Backend(fn, be.name, be.timings_ms, f"{be.note}; input calibration ({cal.method}) applied")
+
+
+def _make_backend(mf: ModelFile, backend: str = "auto", *, calls: int = AUTO_CALLS) -> Backend:
     if backend not in BACKENDS:
         raise ConfigError(f"unknown backend {backend!r} (expected one of {', '.join(BACKENDS)})")
     ref = _numpy_predictor(mf.arrays, mf.model_type)

@@ -31,7 +31,9 @@ what was expected, a directory where any of these fails:
   normalisation arrays equal to model.json's, the npz's/safetensors' model type equal to
   ``model_type``;
 * the model predicts finite values on 8 windows around its own input mean (finite weights
-  such as 1e38 can still overflow).
+  such as 1e38 can still overflow);
+* ``input_calibration``, when present (optional; :mod:`softsense.modelfile.calibration`), has
+  the model's channels in order, finite gains > 0, offsets and pivots, a full scale > 1.
 
 :func:`check_compatible` is the one layout check of a model against a data set or a stream
 (channels, window, rate, robot, target type and grid, layout id).
@@ -205,6 +207,10 @@ def validate_info(info: Any, path: str | Path = "model.json") -> dict[str, Any]:
               '{"mean": [...], "std": [...]}')
         _num_list(path, nm["mean"], n, f"{key}.mean")
         _num_list(path, nm["std"], n, f"{key}.std", positive=True)
+    if info.get("input_calibration") is not None:
+        from softsense.modelfile.calibration import calibration_from_record
+
+        calibration_from_record(info["input_calibration"], ch, path)
     arch = info.get("architecture", {})
     _want(path, isinstance(arch, dict), f"architecture is {_short(arch)}", "an object")
     if mt in TORCH_MODEL_TYPES and "hidden" in arch:
@@ -478,6 +484,14 @@ class ModelFile:
     @property
     def n_outputs(self) -> int:
         return n_outputs(self.info["target_type"], self.info["grid"], self.info["target_names"])
+
+    @property
+    def calibration(self):
+        """The checked input calibration (:class:`softsense.modelfile.calibration.InputCalibration`)
+        of model.json's ``input_calibration``, or None (directories without one)."""
+        from softsense.modelfile.calibration import calibration_of
+
+        return calibration_of(self.info, self.directory / "model.json")
 
 
 def _check_finite_predictions(path: Path, info: Mapping[str, Any], arrays: Mapping[str, np.ndarray]) -> None:
