@@ -104,8 +104,10 @@ class Recording:
 def read_recording(path: str | Path, channels: Sequence[str]) -> Recording:
     """Read the model's ``channels`` from a capture file (sensor log, Nexus CSV, C3D) by name.
 
-    The file's sensor channels (device ``softsense LDR``, or every ``counts`` channel) must be
-    exactly ``channels`` (any order): :class:`LayoutMismatchError` otherwise.
+    The file's sensor channels (its ``counts`` channels of device ``softsense LDR``, or every
+    ``counts`` channel when none is on that device) must be exactly ``channels`` (any order):
+    :class:`LayoutMismatchError` otherwise. Pressure channels: device ``softsense Pressure`` or
+    unit Pa / kPa; payload: the ``payload`` channel of device ``softsense Load``.
     """
     from softsense.capture.io import read_capture
     from softsense.capture.types import ACTUATION_DEVICE, LOAD_DEVICE, SENSOR_DEVICE
@@ -117,9 +119,8 @@ def read_recording(path: str | Path, channels: Sequence[str]) -> Recording:
     a = cap.analogs
     if a is None or not a.channels:
         raise FormatError(path, "has no analog channels", expected="the sensor channels " + ", ".join(channels))
-    sens = [i for i, d in enumerate(a.devices) if d == SENSOR_DEVICE]
-    if not sens:
-        sens = [i for i, u in enumerate(a.units) if str(u).lower() == "counts"]
+    cnt = [i for i, u in enumerate(a.units) if str(u).lower() == "counts"]
+    sens = [i for i in cnt if a.devices[i] == SENSOR_DEVICE] or cnt
     have = [a.channels[i] for i in sens]
     if sorted(have) != sorted(channels):
         from softsense.modelfile.format import _fmt_channels
