@@ -178,3 +178,53 @@ def test_references_simulated_from_the_nominal_joint(joint_model, tmp_path):
     np.testing.assert_allclose(cal.offset, b, atol=0.03)
     info = read_info(out)
     assert json.dumps(info["input_calibration"]["source"]).count("sha256") >= 2
+
+
+def test_evaluate_and_finetune_of_a_calibrated_model(tmp_path, capsys):
+    """train -> calibrate-input -> evaluate (estimator and runtime paths agree, both calibrated)
+    -> finetune (the output keeps the calibration record)."""
+    import sys
+    from pathlib import Path
+
+    import torch
+
+    from softsense.capture.io import write_capture
+
+    torch.set_num_threads(1)
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "learn"))
+    from test_data_fakes import fake_capture
+
+    caps = []
+    for s in range(2):
+        p = tmp_path / f"j{s}.c3d"
+        write_capture(fake_capture("joint", duration_s=1.5, seed=s, phase=0.6 * s), p)
+        caps.append(str(p))
+    test = tmp_path / "jt.c3d"
+    write_capture(fake_capture("joint", duration_s=1.5, seed=40, phase=0.3, sequence="test"), test)
+    data = tmp_path / "d.h5"
+    assert cli.main(["dataset", *caps, "--test", str(test), "--robot", "joint", "--out", str(data)]) == 0
+    model = tmp_path / "fnn"
+    assert cli.main(["train", str(data), "--model", "fnn", "--epochs", "3", "--out", str(model), "--no-progress",
+                     "--threads", "1"]) == 0
+    mean = np.asarray(read_info(model)["input_norm"]["mean"])
+    rng = np.random.default_rng(0)
+    real = write_log(tmp_path / "rest.log", np.round(mean * 0.85 + rng.normal(0, 0.7, (2000, 12))))
+    ref = write_log(tmp_path / "ref.log", np.round(mean + rng.normal(0, 0.7, (2000, 12))))
+    cal = tmp_path / "cal"
+    assert cli.main(["calibrate-input", str(model), "--rest", str(real), "--reference", str(ref),
+                     "--out", str(cal)]) == 0
+
+    def evaluate(m, *extra):
+        capsys.readouterr()
+        assert cli.main(["evaluate", str(m), str(data), "--json", *extra]) == 0
+        return json.loads(capsys.readouterr().out)["summary"]["translation_mm"]["mean"]
+
+    e_cal, e_cal_rt, e_plain = evaluate(cal), evaluate(cal, "--backend", "numpy"), evaluate(model)
+    assert e_cal == pytest.approx(e_cal_rt, rel=1e-4)   # estimator and runtime paths: calibrated alike
+    # the calibration is applied (a 3-epoch net responds weakly to its inputs: compared with the
+    # estimator-vs-runtime difference, not with the error itself)
+    assert abs(e_cal - e_plain) > 100 * abs(e_cal - e_cal_rt) + 1e-6
+    ft = tmp_path / "ft"
+    assert cli.main(["finetune", str(cal), *caps, "--test", str(test), "--epochs", "2", "--strategy", "heads",
+                     "--out", str(ft), "--no-progress"]) == 0
+    assert read_info(ft)["input_calibration"] == read_info(cal)["input_calibration"]
