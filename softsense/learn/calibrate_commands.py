@@ -224,7 +224,7 @@ def write_sequence(path: str | Path, durations: np.ndarray, pressures: np.ndarra
         w = csv.writer(fh)
         w.writerow(["step", "start_s", "duration_s", *(f"P{j + 1}_kPa" for j in range(n))])
         for i, (t, d, p) in enumerate(zip(start, durations, pressures)):
-            w.writerow([i, f"{t:g}", f"{d:g}", *(f"{v / 1e3:g}" for v in p)])
+            w.writerow([i, f"{t:.10g}", f"{d:.10g}", *(f"{v / 1e3:.10g}" for v in p)])
     return Path(path)
 
 
@@ -319,12 +319,19 @@ def _sha(path: Path) -> str:
 
 def calibrate_model_dir(model_dir: str | Path, out: str | Path, record: Mapping[str, Any]) -> Path:
     """Write ``out``: the model directory ``model_dir`` (weights, model.onnx) with model.json's
-    ``input_calibration`` set to ``record`` (checked), atomically (nothing on failure)."""
+    ``input_calibration`` set to ``record`` (checked), atomically (nothing on failure). The
+    training metrics move to ``metrics.before_input_calibration`` (they were measured without it)."""
     from softsense.modelfile import read_model, write_model_dir
 
     mf = read_model(model_dir)
     info = {k: v for k, v in mf.info.items() if k != "files"}
+    if mf.info.get("input_calibration") is not None:
+        log.info("%s already has an input calibration: replaced (the new one maps raw counts onto the reference)",
+                 model_dir)
     info["input_calibration"] = dict(record)
+    # the training metrics were measured on the (simulated) data without this calibration
+    if info.get("metrics") and "before_input_calibration" not in info["metrics"]:
+        info["metrics"] = {"before_input_calibration": info["metrics"]}
     extra = None
     if mf.onnx_path is not None:
         data = Path(mf.onnx_path).read_bytes()  # the uncalibrated net: the calibration is applied in front
@@ -421,6 +428,11 @@ def run_calibrate_input(args: argparse.Namespace) -> int:
             rb = _robot(args.robot or minfo["robot"], _overrides(args))
             _check_robot(rb, minfo)
         durs, pres = read_sequence(args.sequence, None if rb is None else rb.n_chambers)
+        if rb is not None:
+            pmax = float(rb.actuation.pressure_max)
+            if pres.min() < 0 or pres.max() > pmax * (1 + 1e-9):
+                raise FormatError(args.sequence, f"pressures {pres.min() / 1e3:g} .. {pres.max() / 1e3:g} kPa",
+                                  expected=f"0 .. {pmax / 1e3:g} kPa, the working range of {rb.name}")
         if rec.duration_s < 0.5 * float(durs.sum()):
             raise FormatError(rec.path, f"{rec.duration_s:.1f} s of samples for a {float(durs.sum()):g} s sequence",
                               expected="a recording of the whole sequence")

@@ -12,6 +12,9 @@ Input ``X`` : (B, W, C) raw sensor windows (counts, oldest sample first), or one
 ``output_mean``, ``output_std`` : (D,) per-output statistics of the training targets (for
 torch models the rotation entries have mean 0, std 1: they are not standardised).
 
+0. When model.json holds an ``input_calibration`` record, ``X`` is first calibrated elementwise
+   (:mod:`softsense.modelfile.calibration`; :func:`softsense.modelfile.make_backend` applies it
+   in front of this module's predictors, which see only the weight arrays).
 1. ``Xn = (X - input_mean) / input_std`` (broadcast over the channel axis).
 2. ``x = Xn.reshape(B, W * C)``: row-major flattening, feature index ``w * C + c``.
 3. a model-specific map gives ``z`` (B, D) in normalised target units.
