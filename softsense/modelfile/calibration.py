@@ -178,11 +178,23 @@ class CalibratedPredictor:
     def __init__(self, fn: Callable[[np.ndarray], np.ndarray], calibration: InputCalibration):
         self.fn = fn
         self.calibration = calibration
-        self._g, self._o, self._p = calibration.arrays()
+        g, o, p = calibration.arrays()
+        self._g = g
+        self._b = p - g * p + o  # u_cal = g u + b
         self._fs = float(calibration.full_scale)
 
     def __call__(self, X: np.ndarray) -> np.ndarray:
-        X = np.asarray(X)
-        if X.shape[-1] != self._g.shape[0]:
-            raise ValueError(f"calibration of {self._g.shape[0]} channels applied to {X.shape[-1]}")
-        return self.fn(calibrate_counts(X, self._g, self._o, self._p, self._fs).astype(np.float32))
+        x = np.array(X, dtype=np.float64)  # a copy, transformed in place (the formula of calibrate_counts)
+        if x.shape[-1] != self._g.shape[0]:
+            raise ValueError(f"calibration of {self._g.shape[0]} channels applied to {x.shape[-1]}")
+        fs = self._fs
+        np.clip(x, 0.5, fs - 0.5, out=x)
+        np.divide(fs, x, out=x)
+        x -= 1.0
+        np.log(x, out=x)
+        x *= self._g
+        x += self._b
+        np.exp(x, out=x)
+        x += 1.0
+        np.divide(fs, x, out=x)
+        return self.fn(x.astype(np.float32))
