@@ -281,10 +281,10 @@ def save_model(est, directory: str | Path, *, info: Mapping[str, Any], onnx: str
         ``sensor_rate``, ``marker_rate`` (Hz) required; ``channel_units`` (default "counts"),
         ``layout_id``, ``window``/``target_type``/``grid``/``target_names`` (checked against the
         model when given), ``training`` (merged into the model's training info), ``metrics``,
-        ``config``, ``tool`` and ``provenance`` (extra provenance fields) optional;
-        ``input_calibration`` (a record, kept) optional. A
+        ``config``, ``tool`` and ``provenance`` (extra provenance fields) optional. A
         :class:`softsense.learn.calibration.CalibratedModel` is saved as its inner estimator
-        plus its calibration record. The HDF5
+        plus its ``input_calibration`` record (the only way a record gets into a saved model,
+        so a calibration always travels with the estimator it was applied to). The HDF5
         dataset's root attributes (decoded from JSON) fit here directly.
     onnx : exporter of model.onnx for lstm/fnn (``"graph"`` or ``"torch"``, see
         :func:`export_onnx`), or None for no model.onnx; skipped when ``onnx`` is not installed
@@ -297,8 +297,6 @@ def save_model(est, directory: str | Path, *, info: Mapping[str, Any], onnx: str
     meta = _build_info(est, info)
     if isinstance(est, CalibratedModel):  # the record of the calibration the estimator predicts through
         meta["input_calibration"] = est.record()
-    elif info.get("input_calibration") is not None:
-        meta["input_calibration"] = dict(info["input_calibration"])
     meta = json.loads(to_json(meta))
     arrays = _torch_arrays(est) if _is_torch(est) else dict(est.arrays_)
     writer = _onnx_writer(est, onnx)
