@@ -150,3 +150,38 @@ def test_guided_fit_recovers_a_gain_in_u():
     cal = LogRCalibration.fit_guided(real, counts(z[::-1]), CH)
     np.testing.assert_allclose(cal.gain, g, rtol=0.02)
     np.testing.assert_allclose(cal.offset, b, atol=0.02)
+
+
+def test_rest_calibration_on_the_simulated_joint_with_another_led_bin_and_ldr_batch(tmp_path):
+    """The simulator's own light path: LEDs x1.4 brighter, LDRs x0.7 of R10 (per-unit spreads
+    moved with their nominals, the same parts otherwise). The LDR model is not a pure power law
+    (a dark resistance in parallel) and the ADC has per-unit offsets in counts, so the undo is
+    not exact; it must still remove most of the difference, at every pose."""
+    from softsense.modelfile import write_model_dir
+    from softsense.runtime.model import write_standin_model
+    from softsense.synth.episode import static_response
+
+    rng = np.random.default_rng(0)
+    P = np.vstack([np.zeros(3), rng.uniform(0, 30e3, (30, 3))])  # rest first, then 30 poses
+    nominal = static_response("joint", P)
+    other = {"sensors": {"led": {"intensity_cd": {"nominal": 0.42, "range": [0.294, 0.546]}},
+                         "ldr": {"r10_kohm": {"nominal": 10.5, "range": [7.0, 14.0]}}}}
+    build = static_response("joint", P, overrides=other)
+    assert nominal.converged.all() and build.converged.all()
+    cal = LogRCalibration.fit_rest(build.counts[0], nominal.counts[0], nominal.channels)
+    d_unc = np.abs(build.counts - nominal.counts)
+    d_cal = np.abs(cal.transform(build.counts) - nominal.counts)
+    assert d_unc.mean() > 20                    # the second build reads tens of counts apart
+    assert d_cal.mean() < 0.1 * d_unc.mean()    # calibrated: a tenth of that, or less
+    assert d_cal.max() < 8                      # at every pose and channel (counts)
+    # through a model directory: predictions on the calibrated second build ~ on the nominal
+    plain = write_standin_model(tmp_path / "m", kind="fnn", seed=5)
+    mf = read_model(plain)
+    info = {k: v for k, v in mf.info.items() if k != "files"}
+    info["input_calibration"] = cal.to_record()
+    caldir = write_model_dir(tmp_path / "c", info, mf.arrays)
+    win = lambda c: np.repeat(c[:, None, :], 10, axis=1)  # noqa: E731 - static windows
+    ref = load_live(plain, "numpy").predict(win(nominal.counts))
+    e_unc = rms(load_live(plain, "numpy").predict(win(build.counts)), ref)
+    e_cal = rms(load_live(caldir, "numpy").predict(win(build.counts)), ref)
+    assert e_cal < 0.15 * e_unc
