@@ -25,6 +25,7 @@ from softsense.modelfile.backends import BACKENDS, Backend, make_backend, probe_
 from softsense.modelfile.format import (
     MODEL_FORMAT,
     MODEL_FORMAT_VERSION,
+    CALIBRATED_FORMAT_VERSION,
     MODEL_TYPES,
     NPZ_FORMAT,
     OWN_FILES,
@@ -52,7 +53,7 @@ from softsense.modelfile.numpy_forward import (
 )
 
 __all__ = [
-    "MODEL_FORMAT", "MODEL_FORMAT_VERSION", "SUPPORTED_FORMAT_VERSIONS", "MODEL_TYPES", "TORCH_MODEL_TYPES",
+    "MODEL_FORMAT", "MODEL_FORMAT_VERSION", "CALIBRATED_FORMAT_VERSION", "SUPPORTED_FORMAT_VERSIONS", "MODEL_TYPES", "TORCH_MODEL_TYPES",
     "TARGET_TYPES", "NPZ_FORMAT", "OWN_FILES",
     "ModelFile", "read_model", "read_info", "read_weights", "validate_info", "expected_arrays", "write_model_dir",
     "check_compatible", "describe_layout", "sha256_file", "n_outputs",

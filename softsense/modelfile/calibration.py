@@ -19,8 +19,10 @@ Runtime, the estimators of ``softsense.learn``)::
 model's channel names, same order), ``gain``, ``offset``, ``pivot`` (one finite number per
 channel; gain > 0 keeps the map monotone), ``full_scale`` (N, counts), ``domain`` (a reminder of
 the formula), optional ``uncalibrated`` (channels left at gain 1, offset 0, e.g. saturated at
-rest) and ``source`` (what it was fitted from: files, their sha256, levels). A directory without
-the field (every directory written before it existed) is predicted unchanged.
+rest) and ``source`` (what it was fitted from: files, their sha256, levels). A directory with the
+record has ``format_version`` 2 (a reader predating the record refuses it rather than predict
+without it); a directory without it (every directory written before it existed) stays version 1
+and is predicted unchanged.
 
 ``model.onnx`` stays the uncalibrated network (the same function as the weights): the
 calibration is applied in numpy in front of the ONNX session, so the record in model.json is the

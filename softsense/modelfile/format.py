@@ -8,9 +8,12 @@ A model directory (docs/architecture.md, "Model directory")::
     model.onnx           lstm / fnn, optional: the same function as an ONNX graph (onnx_backend.py)
 
 Version policy (one rule): ``format`` must be ``"softsense-model"`` and ``format_version`` an
-integer in :data:`SUPPORTED_FORMAT_VERSIONS` (today exactly ``1``). Any other value, newer or
-older, a string or a float, is refused; a change of the format that an old reader would
-misread gets a new number.
+integer in :data:`SUPPORTED_FORMAT_VERSIONS` (``1``, or ``2`` for a directory with an
+``input_calibration`` record). Any other value, newer or older, a string or a float, is refused;
+a change of the format that an old reader would misread gets a new number. A reader of version
+1 only would predict a calibrated model without its calibration, so a directory with the record
+is version 2 (:func:`write_model_dir` sets it), version 2 requires the record, and version 1
+must not have one.
 
 :func:`read_model` refuses, with one :class:`~softsense.errors.FormatError` naming the file and
 what was expected, a directory where any of these fails:
@@ -63,6 +66,7 @@ from softsense.errors import ConfigError, FormatError, LayoutMismatchError
 __all__ = [
     "MODEL_FORMAT",
     "MODEL_FORMAT_VERSION",
+    "CALIBRATED_FORMAT_VERSION",
     "SUPPORTED_FORMAT_VERSIONS",
     "MODEL_TYPES",
     "TORCH_MODEL_TYPES",
@@ -84,7 +88,10 @@ __all__ = [
 
 MODEL_FORMAT = "softsense-model"
 MODEL_FORMAT_VERSION = 1
-SUPPORTED_FORMAT_VERSIONS = (1,)
+#: the format_version of a directory with an ``input_calibration`` record: a reader that predates
+#: the record would predict without it, so such a directory must be refused by it
+CALIBRATED_FORMAT_VERSION = 2
+SUPPORTED_FORMAT_VERSIONS = (1, 2)
 MODEL_TYPES = ("lstm", "fnn", "svr", "svr-nystroem", "mvlr")
 TORCH_MODEL_TYPES = ("lstm", "fnn")
 TARGET_TYPES = ("rigid", "bezier", "markers")
@@ -207,7 +214,12 @@ def validate_info(info: Any, path: str | Path = "model.json") -> dict[str, Any]:
               '{"mean": [...], "std": [...]}')
         _num_list(path, nm["mean"], n, f"{key}.mean")
         _num_list(path, nm["std"], n, f"{key}.std", positive=True)
-    if info.get("input_calibration") is not None:
+    has_cal = info.get("input_calibration") is not None
+    _want(path, has_cal == (ver == CALIBRATED_FORMAT_VERSION),
+          f"format_version {ver} " + ("with" if has_cal else "without") + " an input_calibration record",
+          f"format_version {CALIBRATED_FORMAT_VERSION} exactly for a model with input_calibration, "
+          f"{MODEL_FORMAT_VERSION} otherwise")
+    if has_cal:
         from softsense.modelfile.calibration import calibration_from_record
 
         calibration_from_record(info["input_calibration"], ch, path)
@@ -577,6 +589,8 @@ def write_model_dir(directory: str | Path, info: Mapping[str, Any], arrays: Mapp
                 files[role] = name
         files["sha256"] = {name: sha256_file(tmp / name) for r, name in files.items()}
         meta = _finite_json(dict(info))
+        meta["format_version"] = (CALIBRATED_FORMAT_VERSION if meta.get("input_calibration") is not None
+                                  else MODEL_FORMAT_VERSION)
         meta["files"] = files
         text = json.dumps(meta, indent=1, sort_keys=True, allow_nan=False)
         (tmp / "model.json").write_text(text + "\n", encoding="utf-8")

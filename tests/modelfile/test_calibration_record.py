@@ -129,3 +129,19 @@ def test_bad_records_are_refused_naming_model_json(dirs, tmp_path, bad, what):
 def test_record_checker_accepts_without_model_channels():
     cal = calibration_from_record(record(4))
     assert len(cal.gain) == 12
+
+
+def test_a_calibrated_directory_is_format_version_2(dirs, tmp_path):
+    # a reader of version 1 only would predict without the calibration: it must refuse the file
+    assert read_info(dirs["fnn_cal"])["format_version"] == 2
+    assert read_info(dirs["fnn"])["format_version"] == 1
+    for version, rec, what in ((1, record(1), "format_version 1 with"), (2, None, "format_version 2 without")):
+        d = tmp_path / f"v{version}"
+        calibrated_copy(dirs["fnn"], d, record(1))
+        info = json.loads((d / "model.json").read_text())
+        info["format_version"] = version
+        if rec is None:
+            info.pop("input_calibration")
+        (d / "model.json").write_text(json.dumps(info))
+        with pytest.raises(FormatError, match=what):
+            read_model(d)
