@@ -6,7 +6,10 @@
 Each episode is written as ``DIR/<robot>_<sequence>_<seed>_<episode>.csv`` (Nexus CSV: Devices
 with the LDR counts, pressures and loads at 1000 Hz, then Trajectories at 100 Hz) with its
 metadata sidecar (``.softsense.json``: robot, layout, seed, episode, sequence, the full config,
-softsense version), plus ``DIR/simulate.json`` recording the command's config and seed. The
+softsense version; with ``--randomize`` also the episode's draw, ``randomization``, and its
+``rest_levels``: the median counts of a 3 s simulated rest recording of the episode's own build
+and of the nominal build, :mod:`softsense.synth.rest`, which ``softsense dataset`` uses to
+rest-calibrate the episode), plus ``DIR/simulate.json`` recording the command's config and seed. The
 output is the same for a given seed and config whatever ``--workers`` is.
 """
 
@@ -96,6 +99,12 @@ def _verified_record(job: dict[str, Any]) -> dict[str, Any] | None:
             "duration_s": job["duration"], "config_sha256": config_sha256(config)}
     if any(md.get(k) != v for k, v in want.items()) or cap.markers is None:
         return None
+    if job.get("nominal_rest") is not None:  # a randomised episode records its rest levels
+        rest = md.get("rest_levels")
+        if not isinstance(rest, Mapping) or rest.get("nominal") != job["nominal_rest"]["levels"] or \
+                rest.get("duration_s") != job["nominal_rest"]["duration_s"] or \
+                rest.get("seed") != _rest_seed(job):
+            return None
     return {"path": str(path), "episode": job["episode"], "frames": int(cap.markers.n_frames),
             "nonconverged": int(md.get("nonconverged_frames", 0)), "gaps": int(cap.markers.n_gaps),
             "simulate_s": 0.0, "write_s": 0.0, "skipped": True}
@@ -129,6 +138,21 @@ def _clean_stale_parts(out: Path, stems: list[str]) -> int:
     return n
 
 
+def _rest_seed(job: Mapping[str, Any]) -> int:
+    from softsense.synth.rest import episode_rest_seed
+
+    return episode_rest_seed(job["seed"], job["episode"], job["sequence"])
+
+
+def _nominal_rest(cfg: Mapping[str, Any], channels: tuple[str, ...]) -> dict[str, Any]:
+    """The nominal build's rest levels (once per run, :data:`softsense.synth.rest.NOMINAL_REST_SEED`)."""
+    from softsense.synth.rest import NOMINAL_REST_SEED, REST_DURATION_S, rest_levels_of
+
+    lv = rest_levels_of(cfg, duration_s=REST_DURATION_S, seed=NOMINAL_REST_SEED)
+    return {"levels": [float(v) for v in lv], "channels": list(channels), "duration_s": REST_DURATION_S,
+            "seed": NOMINAL_REST_SEED}
+
+
 def _run_one(job: dict[str, Any]) -> dict[str, Any]:
     """Simulate and write one episode (runs in a worker process)."""
     from softsense.capture.io import write_capture
@@ -144,6 +168,13 @@ def _run_one(job: dict[str, Any]) -> dict[str, Any]:
                            sequence=job["sequence"], config=config)
     if rand is not None:
         res.capture.metadata["randomization"] = rand
+    nom = job.get("nominal_rest")
+    if nom is not None:  # the rest levels of this episode's build and of the nominal one
+        from softsense.synth.rest import rest_record
+
+        res.capture.metadata["rest_levels"] = rest_record(config, nom["levels"], nom["channels"],
+                                                          seed=_rest_seed(job), duration_s=nom["duration_s"],
+                                                          nominal_seed=nom["seed"])
     t1 = time.perf_counter()
     write_capture(res.capture, job["path"])
     t2 = time.perf_counter()
@@ -190,10 +221,12 @@ def simulate_to_files(robot: str, *, duration: float, seed: int, out: str | Path
         from softsense.synth.randomize import load_randomization
 
         randomize = load_randomization(rb, randomize or None)
+    nominal_rest = None if randomize is None else _nominal_rest(cfg, tuple(rb.channels))
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     jobs = [{"robot": robot, "duration": float(duration), "seed": int(seed), "episode": e, "sequence": sequence,
-             "config": cfg, "path": _episode_path(out, robot, sequence, seed, e, fmt), "randomize": randomize}
+             "config": cfg, "path": _episode_path(out, robot, sequence, seed, e, fmt), "randomize": randomize,
+             "nominal_rest": nominal_rest}
             for e in range(episodes)]
     n_stale = _clean_stale_parts(out, [Path(j["path"]).name for j in jobs])
     if n_stale:
@@ -243,7 +276,8 @@ def simulate_to_files(robot: str, *, duration: float, seed: int, out: str | Path
     records.sort(key=lambda r: r["episode"])
     summary = provenance(tool="softsense simulate", config={k: cfg[k] for k in ("robot", "sensors", "episode")},
                          seed=int(seed), robot=robot, sequence=sequence, duration_s=float(duration),
-                         episodes=records, randomization=None if randomize is None else randomize.record())
+                         episodes=records, randomization=None if randomize is None else randomize.record(),
+                         nominal_rest_levels=nominal_rest)
     with atomic_open(out / f"simulate_{Path(robot).stem}_{sequence}_s{seed}.json", "w") as fh:
         fh.write(to_json(summary))
     return records
