@@ -19,12 +19,17 @@ and the same steps simulated on the model's robot (static equilibria, noise-free
     softsense calibration-sequence MODEL_DIR --out seq.csv
     softsense calibrate-input MODEL_DIR --guided poses.log --sequence seq.csv --out MODEL_CAL
 
-The simulated reference is the *nominal* build of the model's robot (``model.json`` ``robot``,
-or ``--robot``, with ``--set``/``--config`` overrides), simulated on the fly: it is the level the
-randomised pre-training calibrates every drawn build to (``randomized_transfer_data``), it needs
-no change to how models are trained, and it works for model directories written before this
-command existed. ``--reference FILE`` gives a recorded reference instead (a simulated rest
-recording for ``--rest``; a recording of the sequence on the reference build for ``--guided``).
+The rest reference of a model trained on rest-calibrated inputs (``softsense dataset`` of
+``simulate --randomize`` captures: model.json ``training.rest_calibration``) is the one its
+training inputs were mapped onto, ``reference_rest_levels``: ``--rest`` uses exactly those
+levels, so the real build lands where every pre-training build did. Otherwise (a model trained
+on raw counts, or one written before the record existed) the simulated reference is the
+*nominal* build of the model's robot (``model.json`` ``robot``, or ``--robot``, with
+``--set``/``--config`` overrides), simulated on the fly (noise-free steady rest). Giving
+``--robot``, ``--set`` or ``--config`` asks for that simulated reference even when the model
+records one (with a warning). ``--reference FILE`` gives a recorded reference instead (a
+simulated rest recording for ``--rest``; a recording of the sequence on the reference build for
+``--guided``).
 
 Checks before any output (each one line, exit 2, no output directory): the recording's sensor
 channels are the model's (same names); a rest recording is at rest: chamber pressures below
@@ -54,7 +59,7 @@ __all__ = [
     "REST_MAX_PRESSURE_PA", "REST_MAX_MOTION_COUNTS", "REST_MIN_S", "SATURATION_MARGIN_COUNTS",
     "SEQUENCE_MAGIC", "GUIDED_GAIN_RANGE",
     "Recording", "read_recording", "check_rest", "saturated_channels", "guided_sequence", "write_sequence",
-    "read_sequence", "reference_rest", "reference_guided", "calibrate_model_dir",
+    "read_sequence", "reference_rest", "reference_guided", "recorded_rest_reference", "calibrate_model_dir",
     "configure_calibrate_input", "run_calibrate_input", "configure_calibration_sequence",
     "run_calibration_sequence",
 ]
@@ -295,6 +300,28 @@ def reference_rest(rb: Any) -> np.ndarray:
     return np.asarray(st.counts[0], np.float64)
 
 
+def recorded_rest_reference(minfo: Mapping[str, Any], channels: Sequence[str],
+                            path: str | Path = "model.json") -> tuple[np.ndarray, dict[str, Any]] | None:
+    """The rest levels a model's training inputs were calibrated onto: (C,) float64 counts in the
+    order of ``channels`` and the record (model.json ``training.rest_calibration``, written by
+    ``softsense train`` on a rest-calibrated dataset), or None when the model has none.
+    :class:`FormatError` naming ``path`` on a malformed record."""
+    rec = (minfo.get("training") or {}).get("rest_calibration") if isinstance(minfo.get("training"), Mapping) else None
+    if rec is None:
+        return None
+    names = rec.get("channels") if isinstance(rec, Mapping) else None
+    vals = rec.get("reference_rest_levels") if isinstance(rec, Mapping) else None
+    ok = (isinstance(names, list) and isinstance(vals, list) and len(names) == len(vals)
+          and sorted(str(n) for n in names) == sorted(channels)
+          and all(isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) and v > 0
+                  for v in vals))
+    if not ok:
+        raise FormatError(path, "training.rest_calibration.reference_rest_levels is not one positive count per "
+                          "channel", expected=f"reference_rest_levels for the channels {list(channels)}")
+    by = dict(zip((str(n) for n in names), (float(v) for v in vals)))
+    return np.array([by[c] for c in channels], dtype=np.float64), dict(rec)
+
+
 def reference_guided(rb: Any, durations: np.ndarray, pressures: np.ndarray, rate: float = 100.0) -> np.ndarray:
     """(T, C) float64 counts of the sequence on ``rb``: each step's noise-free static reading,
     repeated for its duration at ``rate`` (quantile matching needs the time shares only)."""
@@ -414,10 +441,23 @@ def run_calibrate_input(args: argparse.Namespace) -> int:
             ref = rest_levels(ref_rec.counts)
             source.update(reference=str(ref_rec.path), reference_sha256=_sha(ref_rec.path))
         else:
-            rb = _robot(args.robot or minfo["robot"], _overrides(args))
-            _check_robot(rb, minfo)
-            ref = reference_rest(rb)
-            source.update(reference=f"simulated rest of the nominal {rb.name} (layout {rb.layout_id})")
+            recorded = recorded_rest_reference(minfo, channels, model / "model.json")
+            explicit = bool(args.robot or args.sets or args.config)
+            if recorded is not None and not explicit:  # the level the training inputs were mapped onto
+                ref, rrec = recorded
+                source.update(reference="the model's training reference: model.json training.rest_calibration "
+                                        "reference_rest_levels (the nominal build's simulated rest levels)",
+                              reference_nominal_seed=rrec.get("nominal_seed"),
+                              reference_duration_s=rrec.get("duration_s"))
+            else:
+                if recorded is not None:
+                    echo("warning: the model was trained on inputs rest-calibrated onto its recorded reference "
+                         "(model.json training.rest_calibration); --robot/--set/--config simulate another one",
+                         err=True)
+                rb = _robot(args.robot or minfo["robot"], _overrides(args))
+                _check_robot(rb, minfo)
+                ref = reference_rest(rb)
+                source.update(reference=f"simulated rest of the nominal {rb.name} (layout {rb.layout_id})")
         sat = sorted(set(sat) | set(saturated_channels(ref, channels, fs)), key=channels.index)
         cal = LogRCalibration.fit_rest(real, ref, channels, full_scale=fs)
         source["rest_levels_reference"] = np.asarray(ref).round(3).tolist()

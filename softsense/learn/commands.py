@@ -128,6 +128,11 @@ def configure_dataset(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print the per-episode report as JSON")
     parser.add_argument("--lenient", action="store_true",
                         help="drop and count implausible LDR rows / marker frames instead of refusing the file")
+    parser.add_argument("--rest-calibrate", choices=("auto", "on", "off"), default="auto",
+                        help="map each capture's LDR counts from its recorded rest level onto the nominal build's "
+                             "(captures of 'simulate --randomize' record both) before windowing, as the "
+                             "sim-to-real study does; auto (default): when every capture records them; on: "
+                             "required; off: raw counts")
 
 
 
@@ -154,7 +159,8 @@ def run_dataset(args: argparse.Namespace) -> int:
     test = _read_captures(args.test)
     info, eps, report = build_dataset(caps, robot=args.robot, grid=args.grid, window=args.window, test=test,
                                       val_fraction=args.val_fraction, seed=args.seed, blocks=args.blocks,
-                                      lenient=args.lenient)
+                                      lenient=args.lenient,
+                                      rest_calibrate={"auto": None, "on": True, "off": False}[args.rest_calibrate])
     write_dataset(args.out, info, eps)
     if args.json:
         sys.stdout.write(json.dumps(report.to_dict(), indent=1) + "\n")
@@ -163,7 +169,9 @@ def run_dataset(args: argparse.Namespace) -> int:
             echo(line)
         echo(f"wrote {args.out}: {info.robot}, {info.target_type}"
               + (f" {info.grid[0]}x{info.grid[1]}" if info.target_type == "bezier" else "")
-              + f", {len(info.channels)} channels x {info.window} samples")
+              + f", {len(info.channels)} channels x {info.window} samples"
+              + (", rest-calibrated onto the nominal rest levels" if info.provenance.get("rest_calibration")
+                 else ", raw counts"))
     return 0
 
 
@@ -193,7 +201,7 @@ def _metrics_of(results) -> dict[str, Any]:
 
 def run_train(args: argparse.Namespace) -> int:
     _check_common(args, out_dir=True)
-    from softsense.learn.data import as_dataset, split_arrays
+    from softsense.learn.data import REST_CALIBRATION_KEY, as_dataset, rest_calibration_record, split_arrays
     from softsense.learn.evaluate import evaluate_model
     from softsense.learn.modeldir import save_model
     from softsense.learn.studies import fit_on_dataset
@@ -215,6 +223,9 @@ def run_train(args: argparse.Namespace) -> int:
     info = dict(tm.info)
     info["metrics"] = _metrics_of(results)
     info["tool"] = "softsense train"
+    rest = rest_calibration_record(ds.info, info["channels"])
+    if rest is not None:  # trained on rest-calibrated inputs: the reference calibrate-input maps a build onto
+        info["training"] = {**dict(info.get("training") or {}), REST_CALIBRATION_KEY: rest}
     save_model(tm.estimator, out, info=info)
     shutil.rmtree(ckpt, ignore_errors=True)
     con = _console(stderr=False)
@@ -532,7 +543,10 @@ def run_finetune(args: argparse.Namespace) -> int:
                    "epochs": args.epochs, "lr": summ.lr,
                    "min_steps": args.min_steps, "epochs_run": summ.epochs,
                    "seed": args.seed, "val_fraction": args.val_fraction},
-        "training": {"finetune_of": str(args.model), "n_finetune_frames": int(idx.size)},
+        "training": {"finetune_of": str(args.model), "n_finetune_frames": int(idx.size),
+                     # the pre-training's rest reference stays the model's input reference
+                     **({"rest_calibration": minfo["training"]["rest_calibration"]}
+                        if isinstance((minfo.get("training") or {}).get("rest_calibration"), dict) else {})},
         "metrics": {**_metrics_of(results), **({"test_before_finetune": _metrics_of([before])["test"]}
                                                if before is not None else {})},
         "provenance": {"pretrained_model": str(args.model), "pretrained_provenance": minfo.get("provenance")},

@@ -14,6 +14,14 @@
    non-test capture is cut into contiguous time blocks that become the episodes (frames whose
    sensor window would reach into the previous block are dropped, so no sensor sample is
    shared between a training and a validation frame).
+5. rest calibration (``rest_calibrate``): captures of ``softsense simulate --randomize``
+   record the rest levels of their own drawn build and of the nominal build (metadata
+   ``rest_levels``, :mod:`softsense.synth.rest`); each such capture's LDR counts are mapped,
+   before windowing, by the rest calibration (:meth:`softsense.learn.calibration.LogRCalibration.fit_rest`:
+   a per-channel offset in ``u = ln(N / c - 1)``) that puts its rest level onto the nominal
+   one, as the sim-to-real study does. The dataset's provenance records it
+   (``rest_calibration``: the reference levels and every episode's offsets), and
+   ``softsense train`` copies the reference into model.json (:func:`rest_calibration_record`).
 
 The module also holds the small adapters the rest of ``softsense.learn`` uses to read datasets
 and model directories, and the LDR channel subsets of the sensor studies.
@@ -53,7 +61,13 @@ __all__ = [
     "check_model_dataset",
     "thin_indices",
     "NamedSplit",
+    "REST_CALIBRATION_KEY",
+    "episode_rest_calibration",
+    "rest_calibration_record",
 ]
+
+#: key of the rest calibration record in a dataset's provenance and in model.json
+REST_CALIBRATION_KEY = "rest_calibration"
 
 log = logging.getLogger(__name__)
 
@@ -194,9 +208,99 @@ def _sensors(c: Capture, src: str):
     return s
 
 
+def _levels(rec: Mapping[str, Any], key: str, channels: Sequence[str], src: str) -> np.ndarray:
+    """(C,) float64 counts ``rec[key]`` in the order of ``channels`` (the record's own channel
+    names map them); ConfigError naming ``src`` on a malformed record."""
+    names = rec.get("channels")
+    vals = rec.get(key)
+    ok = (isinstance(names, list) and isinstance(vals, list) and len(names) == len(vals)
+          and sorted(str(n) for n in names) == sorted(channels)
+          and all(isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) for v in vals))
+    if not ok:
+        raise ConfigError(f"{src}: metadata rest_levels.{key} is not one finite count per LDR channel "
+                          f"{list(channels)} (expected the record 'softsense simulate --randomize' writes)")
+    by = dict(zip((str(n) for n in names), (float(v) for v in vals)))
+    return np.array([by[c] for c in channels], dtype=np.float64)
+
+
+def episode_rest_calibration(rest: Mapping[str, Any], reference: np.ndarray, channels: Sequence[str],
+                             src: str = "capture") -> tuple[Any, list[str]]:
+    """The rest calibration of one capture onto ``reference``.
+
+    rest : the capture's ``rest_levels`` metadata record; reference : (C,) float64 counts,
+    the reference rest levels in the order of ``channels``. Returns the
+    :class:`~softsense.learn.calibration.LogRCalibration` (offset per channel in ``u``) and the
+    channels left at the identity because the episode's or the reference's rest level is
+    saturated (no calibration information; as ``softsense calibrate-input`` does).
+    """
+    from softsense.learn.calibrate_commands import saturated_channels
+    from softsense.learn.calibration import DEFAULT_FULL_SCALE, LogRCalibration
+
+    lv = _levels(rest, "episode", channels, src)
+    cal = LogRCalibration.fit_rest(lv, reference, channels, full_scale=DEFAULT_FULL_SCALE)
+    sat = sorted(set(saturated_channels(lv, channels, DEFAULT_FULL_SCALE))
+                 | set(saturated_channels(reference, channels, DEFAULT_FULL_SCALE)), key=list(channels).index)
+    return cal.with_identity(sat), sat
+
+
+def _rest_plan(items: Sequence[tuple[Capture, str, bool]], channels: Sequence[str], mode: bool | None
+               ) -> tuple[np.ndarray | None, dict[str, Any] | None]:
+    """Whether to rest-calibrate (``mode``: True, False, None = when every capture records its
+    rest levels) and the reference: (C,) nominal levels every capture must agree on."""
+    recs = [c.metadata.get("rest_levels") for c, _, _ in items]
+    have = [isinstance(r, Mapping) for r in recs]
+    if mode is False or (mode is None and not any(have)):
+        return None, None
+    if not all(have):
+        src = next(src for (_, src, _), h in zip(items, have) if not h)
+        if mode is None:
+            raise ConfigError(f"{src} records no rest levels but other captures do ('softsense simulate --randomize' "
+                              "records them): give --rest-calibrate off to use raw counts for all, or leave out "
+                              "the captures without rest levels")
+        raise ConfigError(f"--rest-calibrate: {src} records no rest levels (metadata rest_levels, written by "
+                          "'softsense simulate --randomize')")
+    ref = None
+    ref_src = ""
+    for (c, src, _), rec in zip(items, recs):
+        nom = _levels(rec, "nominal", channels, src)
+        if ref is None:
+            ref, ref_src, ref_rec = nom, src, rec
+        elif np.max(np.abs(nom - ref)) > 1e-6:
+            j = int(np.argmax(np.abs(nom - ref)))
+            raise ConfigError(f"{src} records nominal rest level {nom[j]:g} counts on {channels[j]}, {ref_src} "
+                              f"{ref[j]:g}: the captures were simulated from different nominal builds; a dataset "
+                              "is calibrated onto one reference (simulate them with the same config, or give "
+                              "--rest-calibrate off)")
+    meta = {"duration_s": ref_rec.get("duration_s"), "nominal_seed": ref_rec.get("nominal_seed"),
+            "statistic": ref_rec.get("statistic", "median")}
+    return ref, meta
+
+
+def rest_calibration_record(dinfo: DatasetInfo, channels: Sequence[str] | None = None) -> dict[str, Any] | None:
+    """The model.json record of a model trained on a rest-calibrated dataset (None when the
+    dataset is not rest-calibrated): ``inputs`` ("rest-calibrated counts"), ``method`` ("rest"),
+    ``channels`` (the model's, a subset of the dataset's in the model's order),
+    ``reference_rest_levels`` ((C,) counts the training inputs' rest levels were mapped onto:
+    the level ``softsense calibrate-input --rest`` maps a real build onto), ``full_scale``,
+    ``duration_s``, ``nominal_seed``, ``statistic``."""
+    rec = (dinfo.provenance or {}).get(REST_CALIBRATION_KEY)
+    if not isinstance(rec, Mapping):
+        return None
+    chans = list(channels) if channels is not None else list(dinfo.channels)
+    by = dict(zip(rec["channels"], rec["reference_rest_levels"]))
+    missing = [c for c in chans if c not in by]
+    if missing:
+        raise LayoutMismatchError(f"channels {missing} are not in the dataset's rest calibration record")
+    return {"inputs": "rest-calibrated counts", "method": "rest", "channels": chans,
+            "reference_rest_levels": [float(by[c]) for c in chans], "full_scale": float(rec["full_scale"]),
+            "duration_s": rec.get("duration_s"), "nominal_seed": rec.get("nominal_seed"),
+            "statistic": rec.get("statistic", "median"), "reference": rec.get("reference")}
+
+
 def build_dataset(captures: Sequence[Capture], *, robot: str = "joint", grid: Sequence[int] | str = (5, 5),
                   window: int = 10, test: Sequence[Capture] = (), val_fraction: float = 0.2, seed: int = 0,
-                  blocks: int = 10, lenient: bool = False) -> tuple[DatasetInfo, list[Episode], DatasetReport]:
+                  blocks: int = 10, lenient: bool = False, rest_calibrate: bool | None = None
+                  ) -> tuple[DatasetInfo, list[Episode], DatasetReport]:
     """Shape targets + sensor windows of captures, split by episode.
 
     Parameters
@@ -214,6 +318,11 @@ def build_dataset(captures: Sequence[Capture], *, robot: str = "joint", grid: Se
     blocks : number of contiguous time blocks a single non-test capture is cut into
     lenient : implausible LDR rows / marker frames (see :mod:`softsense.capture.validate`) are
         dropped and counted in the report's notes instead of raising :class:`FormatError`
+    rest_calibrate : map each capture's LDR counts, before windowing, from its recorded rest
+        level onto the recorded nominal one (metadata ``rest_levels`` of ``softsense simulate
+        --randomize``; every capture must agree on the nominal levels). None (default): when
+        every capture records rest levels (none recording them: raw counts; some: ConfigError);
+        True: required of every capture; False: raw counts
 
     Returns
     -------
@@ -279,6 +388,9 @@ def build_dataset(captures: Sequence[Capture], *, robot: str = "joint", grid: Se
         if vrep.bad_sensor_rows or vrep.dropped_frames:
             notes.append(vrep.note())
     # --- end of ingestion plausibility ---
+    rest_ref, rest_meta = _rest_plan(items, tuple(ref_ch), rest_calibrate)
+    if rest_ref is not None and set(ref_units) != {"counts"}:
+        raise ConfigError(f"rest calibration works on ADC counts; the LDR channels are in {sorted(set(ref_units))}")
     rng = np.random.default_rng(seed)
     non_test = [k for k, (_, _, is_t) in enumerate(items) if not is_t]
     # split assignment per item: list of (start, stop, split) marker-row blocks
@@ -317,12 +429,18 @@ def build_dataset(captures: Sequence[Capture], *, robot: str = "joint", grid: Se
     marker_names: tuple[str, ...] = ()
     tnames: tuple[str, ...] = ()
     used_names: set[str] = set()
+    rest_eps: list[dict[str, Any]] = []
     for k, (c, src, _) in enumerate(items):
         tg = capture_targets(c, layout, g)
         uv, marker_names, tnames = tg.uv, tg.marker_names, tg.target_names
         s = _sensors(c, src)
         times = c.markers.times
-        win = sensor_windows(s.samples, s.t0, s.rate, times, window)
+        samples = s.samples
+        if rest_ref is not None:  # elementwise, so the same before or after windowing; NaN stays NaN
+            cal, sat = episode_rest_calibration(c.metadata["rest_levels"], rest_ref, tuple(ref_ch), src)
+            samples = cal.transform(samples).astype(np.float64)
+            rest_eps.append({"source": src, "offset": [round(v, 6) for v in cal.offset], "uncalibrated": sat})
+        win = sensor_windows(samples, s.t0, s.rate, times, window)
         blocks_k = plans[k]
         for b, (lo, hi, split) in enumerate(blocks_k):
             sl = slice(lo, hi)
@@ -353,9 +471,20 @@ def build_dataset(captures: Sequence[Capture], *, robot: str = "joint", grid: Se
                                     n_dropped=int(hi - lo - idx.size)))
     if sum(len(e.t) for e in episodes) == 0:
         raise ConfigError("no frame has both a fitted shape and a full sensor window")
+    rest_rec = None
+    if rest_ref is not None:
+        from softsense.learn.calibration import DEFAULT_FULL_SCALE
+
+        rest_rec = {"method": "rest", "channels": list(ref_ch), "reference_rest_levels": rest_ref.tolist(),
+                    "full_scale": DEFAULT_FULL_SCALE, **rest_meta,
+                    "reference": "the nominal build's simulated rest levels recorded by the captures",
+                    "domain": "u = ln(N / counts - 1); u_cal = u + offset", "episodes": rest_eps}
+        notes.append(f"rest-calibrated: {len(rest_eps)} capture(s) mapped onto the nominal rest levels "
+                     f"(offsets in u {min(min(e['offset']) for e in rest_eps):+.3f} .. "
+                     f"{max(max(e['offset']) for e in rest_eps):+.3f})")
     report = DatasetReport(tuple(reports), tuple(notes))
     config = {"robot": robot_label, "grid": list(g), "window": window, "val_fraction": float(val_fraction),
-              "seed": int(seed), "blocks": int(blocks),
+              "seed": int(seed), "blocks": int(blocks), "rest_calibrate": rest_ref is not None,
               "sources": [src for _, src, _ in items], "test_sources": [src for _, src, t in items if t]}
     layout_ids = sorted({str(c.metadata["layout_id"]) for c, _, _ in items if "layout_id" in c.metadata})
     info = DatasetInfo(
@@ -363,7 +492,8 @@ def build_dataset(captures: Sequence[Capture], *, robot: str = "joint", grid: Se
         marker_rate=float(ref_mrate), channels=tuple(ref_ch), channel_units=tuple(ref_units),
         target_names=tuple(tnames), marker_names=tuple(marker_names), uv=uv,
         provenance=provenance(tool="softsense dataset", config=config, seed=int(seed),
-                              layout_ids=layout_ids, report=report.to_dict()))
+                              layout_ids=layout_ids, report=report.to_dict(),
+                              **({REST_CALIBRATION_KEY: rest_rec} if rest_rec is not None else {})))
     return info, episodes, report
 
 
