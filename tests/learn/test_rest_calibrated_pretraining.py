@@ -181,3 +181,22 @@ def test_calibrate_input_maps_a_real_build_onto_the_recorded_reference(run):
     cal3 = json.loads((root / "model_sim_cal" / "model.json").read_text())["input_calibration"]
     np.testing.assert_allclose(cal3["offset"], counts_to_u(reference_rest(rb)) - counts_to_u(np.median(rest, 0)),
                                atol=1e-9)
+
+
+def test_resumed_run_keeps_episodes_only_with_their_rest_levels(run, tmp_path):
+    import shutil
+
+    from softsense.synth.commands import simulate_to_files
+
+    out = tmp_path / "sim"
+    shutil.copytree(run["root"] / "sim", out)
+    recs = simulate_to_files("joint", duration=1.0, seed=3, out=out, episodes=2, randomize="")
+    assert [r.get("skipped") for r in recs] == [True, True]
+    # an episode written before the record existed is simulated again (and then records it)
+    side = Path(str(recs[0]["path"]) + ".softsense.json")
+    obj = json.loads(side.read_text())
+    before = obj["metadata"].pop("rest_levels")
+    side.write_text(json.dumps(obj))
+    recs = simulate_to_files("joint", duration=1.0, seed=3, out=out, episodes=2, randomize="")
+    assert [bool(r.get("skipped")) for r in recs] == [False, True]
+    assert json.loads(side.read_text())["metadata"]["rest_levels"] == before
