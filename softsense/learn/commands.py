@@ -499,7 +499,9 @@ def run_finetune(args: argparse.Namespace) -> int:
         info, eps, report = build_dataset(_read_captures(args.captures), robot=minfo["robot"],
                                           grid=grid if minfo.get("target_type") == "bezier" else (5, 5),
                                           window=int(minfo["window"]), test=_read_captures(args.test),
-                                          val_fraction=args.val_fraction, seed=args.seed)
+                                          val_fraction=args.val_fraction, seed=args.seed,
+                                          # a model with an input calibration calibrates raw counts itself
+                                          rest_calibrate=False if minfo.get("input_calibration") else None)
         ds = Dataset(info, tuple(eps), "<captures>")
         for line in report.lines():
             log.info(line)
