@@ -158,7 +158,9 @@ def test_calibrate_input_maps_a_real_build_onto_the_recorded_reference(run):
     rest = rest_recording(cfg, duration_s=3.0, seed=123)
     log = _write_log(root / "real_rest.log", ch, rest)
     _run("calibrate-input", root / "model", "--rest", log, "--out", root / "model_cal")
-    cal = json.loads((root / "model_cal" / "model.json").read_text())["input_calibration"]
+    cal_info = json.loads((root / "model_cal" / "model.json").read_text())
+    cal = cal_info["input_calibration"]
+    assert cal_info["training"]["rest_calibration"] == minfo["training"]["rest_calibration"]  # kept
     assert "training reference" in cal["source"]["reference"]
     np.testing.assert_allclose(cal["offset"], counts_to_u(ref) - counts_to_u(np.median(rest, 0)), atol=1e-9)
     assert cal["source"]["rest_levels_reference"] == ref.round(3).tolist()
