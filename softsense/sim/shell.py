@@ -227,6 +227,9 @@ class _Pattern(NamedTuple):
     cav_active_off: np.ndarray  # (K + 1,) int64
     sections: tuple  # first entry in `slot` of (membrane, bending, cavities, contact, diagonal) blocks
     keys: np.ndarray | None = None  # (nnz,) sorted row * n_free + col of the CSR entries (slot lookup)
+    # (C, M, 144) int64 CSR slot of entry (a, i, b, j) of each contact node's block with each of its
+    # candidate triangles (nnz = dump slot: a fixed DOF), for softsense.sim._contact_kernels
+    sc_slots: np.ndarray | None = None
 
 
 class ShellState(NamedTuple):
@@ -552,10 +555,23 @@ def _build_pattern(model: ShellModel) -> _Pattern:
     act_rows = (np.concatenate([a + o for a, o in zip(cav_active, face_off[:-1])]) if nk
                 else np.zeros(0)).astype(np.int64)
     act_off = np.concatenate([[0], np.cumsum([len(a) for a in cav_active])]).astype(np.int64)
+    sc_slots = np.zeros((0, 1, 144), np.int64)
+    if len(model.sc_nodes):
+        nc, m = model.sc_cands.shape[:2]
+        quad = np.concatenate([np.broadcast_to(model.sc_nodes[:, None, None], (nc, m, 1)), model.sc_cands], 2)
+        fi = fidx[(3 * quad[..., None] + np.arange(3)).reshape(nc, m, 12)]  # (C, M, 12)
+        rr = np.repeat(fi, 12, axis=2)
+        cc = np.tile(fi, (1, 1, 12))
+        ok = (rr >= 0) & (cc >= 0)
+        kk = np.where(ok, rr * nf + cc, 0)
+        pos = np.minimum(np.searchsorted(uniq, kk), len(uniq) - 1)
+        if not np.all(uniq[pos][ok] == kk[ok]):
+            raise AssertionError("internal: a surface-contact Hessian entry is missing from the pattern")
+        sc_slots = np.ascontiguousarray(np.where(ok, pos, len(uniq)).astype(np.int64))
     return _Pattern(slot_all, indptr, uc.astype(np.int64), len(uniq), nf, diag_slot, fidx, cav_active,
                     tuple(_elem_dofs(c).ravel() for c in model.cavities), _elem_dofs(model.triangles).ravel(),
                     _elem_dofs(model.hinges).ravel(), np.ascontiguousarray(cav_faces), face_off, act_rows, act_off,
-                    sections, uniq)
+                    sections, uniq, sc_slots)
 
 
 def shell_rest_state(model: ShellModel) -> ShellState:
@@ -786,14 +802,40 @@ def _candidate_coords(model: ShellModel, x: np.ndarray):
     return P, e1, e2, det, l1, l2, score
 
 
+def _contact_module(backend: str = "auto"):
+    """softsense.sim._contact_kernels for ``backend`` (as :func:`shell_energy`'s), or None for numpy."""
+    if _energy_backend(backend) is None:
+        return None
+    return kernel_module("softsense.sim._contact_kernels")
+
+
+def _select_numba(kc, model: ShellModel, x: np.ndarray, previous: np.ndarray | None, keep_tol: float):
+    nc = len(model.sc_nodes)
+    sel = np.empty(nc, np.int64)
+    best = np.empty(nc)
+    prev = _NO_SEL if previous is None else np.ascontiguousarray(previous, dtype=np.int64)
+    if previous is not None and prev.shape != (nc,):
+        raise ConfigError(f"previous selection must be ({nc},), got {prev.shape}")
+    kc.select_kernel(np.ascontiguousarray(x, dtype=np.float64), model.sc_nodes, model.sc_cands, model.sc_valid,
+                     prev, previous is not None, float(keep_tol), sel, best)
+    return sel, best
+
+
+_NO_SEL = np.zeros(0, np.int64)
+
+
 def surface_selection(model: ShellModel, x: np.ndarray, previous: np.ndarray | None = None,
-                      keep_tol: float = 1e-6) -> np.ndarray:
+                      keep_tol: float = 1e-6, backend: str = "auto") -> np.ndarray:
     """(C,) int64: the candidate triangle under each contact node at ``x (N, 3)`` m (the one
     containing its (x, y), else the nearest in barycentric terms). With ``previous``, a node
     keeps its triangle while it is still inside it up to ``keep_tol`` (barycentric units): at a
-    vertex or an edge the choice then does not flip back and forth between Newton iterations."""
+    vertex or an edge the choice then does not flip back and forth between Newton iterations.
+    ``backend`` : as :func:`shell_energy`'s (numba kernel or the numpy reference; identical)."""
     if not len(model.sc_nodes):
         return np.zeros(0, np.int64)
+    kc = _contact_module(backend)
+    if kc is not None:
+        return _select_numba(kc, model, x, previous, keep_tol)[0]
     score = _candidate_coords(model, np.asarray(x, dtype=np.float64))[-1]
     best = np.argmax(score, axis=1)
     if previous is not None:
@@ -829,12 +871,15 @@ def _surface_geometry(model: ShellModel, x: np.ndarray, selection: np.ndarray | 
     return gap, pen, act, u, nodes
 
 
-def surface_inside(model: ShellModel, x: np.ndarray) -> np.ndarray:
+def surface_inside(model: ShellModel, x: np.ndarray, backend: str = "auto") -> np.ndarray:
     """(C,) float64: for each surface-contact node, the least barycentric weight of its (x, y) in
     the best candidate triangle at ``x (N, 3)`` m: >= 0 when some candidate lies under it, < 0
     when it slid off all of them (its contact then extrapolates the nearest one)."""
     if not len(model.sc_nodes):
         return np.zeros(0)
+    kc = _contact_module(backend)
+    if kc is not None:
+        return _select_numba(kc, model, x, None, 0.0)[1]
     return _candidate_coords(model, np.asarray(x, dtype=np.float64))[-1].max(axis=1)
 
 
@@ -1038,12 +1083,14 @@ def _shell_energy_numba(kn, model: ShellModel, x: np.ndarray, pressures: np.ndar
                               c(model.contact_points), c(model.contact_normals), c(ka), order, g, data, slot, sec[3],
                               sec[4])
     if len(model.sc_nodes):
-        ep, gp, hp = surface_contact_terms(model, x, order, contact_selection)
-        energy += ep
-        if gp is not None:
-            g += gp.reshape(-1)
-        if hp is not None:
-            data += np.bincount(hp[0], weights=hp[1], minlength=len(data))
+        kc = kernel_module("softsense.sim._contact_kernels")
+        sel = (_select_numba(kc, model, x, None, 0.0)[0] if contact_selection is None
+               else np.ascontiguousarray(contact_selection, dtype=np.int64))
+        if sel.shape != (len(model.sc_nodes),):
+            raise ConfigError(f"contact_selection must be ({len(model.sc_nodes)},), got {sel.shape}")
+        energy += kc.contact_kernel(x, model.sc_nodes, model.sc_cands, sel, float(model.sc_offset), c(model.sc_ka),
+                                    bool(model.sc_bonded), order, g, data, pat.sc_slots,
+                                    np.empty(len(model.sc_nodes)))
     hess = _csr(pat, data[: pat.nnz]) if order >= 2 else None
     return EnergyTerms(float(energy), g.reshape(n, 3), hess, vols, vg)
 
@@ -1123,7 +1170,7 @@ def _newton(model: ShellModel, x0: np.ndarray, p0: np.ndarray, vtarget: np.ndarr
     res = np.inf
 
     has_sc = len(model.sc_nodes) > 0
-    sel = surface_selection(model, x) if has_sc else None
+    sel = surface_selection(model, x, backend=opts.energy_backend) if has_sc else None
     switches = np.zeros(len(model.sc_nodes), np.int64)
 
     def energy(xt, pt, order):
@@ -1151,7 +1198,7 @@ def _newton(model: ShellModel, x0: np.ndarray, p0: np.ndarray, vtarget: np.ndarr
     t = energy(x, p, 1)
     for it in range(1, opts.max_iter + 1):
         if has_sc:  # re-select the surface under each contact node; frozen within the iteration
-            new = surface_selection(model, x, sel)
+            new = surface_selection(model, x, sel, backend=opts.energy_backend)
             # a node pressed into a crease (a valley of the piecewise-linear surface) would flip
             # between the two faces forever: after two flips it keeps its face for this solve
             # (it then rests on that face's plane extended a little past the crease)

@@ -136,3 +136,50 @@ def test_contact_validation():
     with pytest.raises(ConfigError):  # no valid candidate
         make_shell_model(m.vertices, m.faces, thickness=1e-3, material=Yeoh(1e5), contact_nodes=[4],
                          contact_candidates=[[[-1, -1, -1]]], surface_stiffness=1e7)
+
+
+def _padded_sheets(bonded, seed):
+    """As _two_sheets, but each node gets a random subset of the lower triangles (the rest -1
+    padding) and a few lower triangles are folded over (degenerate / inverted in (x, y))."""
+    full, nv = _two_sheets(bonded)
+    rng = np.random.default_rng(seed)
+    cand = full.sc_cands.copy()
+    keep = rng.random(cand.shape[:2]) < 0.4
+    keep[np.arange(len(keep)), rng.integers(0, cand.shape[1], len(keep))] = True
+    cand[~keep] = -1
+    model = make_shell_model(full.rest, full.triangles, thickness=1e-3, material=full.material, bending_scale=1.0,
+                             fixed=full.fixed, prestretch=1.02, contact_nodes=full.sc_nodes, contact_candidates=cand,
+                             contact_offset=GAP, surface_stiffness=5e7, surface_bonded=bonded)
+    x = _pressed_state(model, nv, seed)
+    lower = np.arange(nv, 2 * nv)
+    x[lower[rng.choice(nv, 3, replace=False)], :2] += 0.012 * rng.normal(size=(3, 2))  # fold some triangles
+    return model, x
+
+
+@pytest.mark.parametrize("bonded", [False, True])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_contact_kernels_match_numpy_reference(bonded, seed):
+    """The numba selection / inside / contact terms (softsense.sim._contact_kernels) against
+    the numpy reference, with padded candidates, degenerate triangles and a kept selection."""
+    pytest.importorskip("numba")
+    from softsense.sim.shell import surface_inside
+
+    model, x = _padded_sheets(bonded, seed)
+    sel_a = surface_selection(model, x, backend="numba")
+    sel_b = surface_selection(model, x, backend="numpy")
+    np.testing.assert_array_equal(sel_a, sel_b)
+    rng = np.random.default_rng(seed)
+    prev = rng.integers(0, model.sc_cands.shape[1], len(sel_a))
+    for tol in (1e-6, 0.3):
+        np.testing.assert_array_equal(surface_selection(model, x, prev, tol, backend="numba"),
+                                      surface_selection(model, x, prev, tol, backend="numpy"))
+    np.testing.assert_array_equal(surface_inside(model, x, backend="numba"), surface_inside(model, x, backend="numpy"))
+    for sel in (None, prev):
+        for order in (0, 1, 2):
+            a = shell_energy(model, x, np.zeros(0), order=order, backend="numba", contact_selection=sel)
+            b = shell_energy(model, x, np.zeros(0), order=order, backend="numpy", contact_selection=sel)
+            assert a.energy == pytest.approx(b.energy, rel=1e-12)
+            np.testing.assert_allclose(a.grad, b.grad, rtol=0, atol=1e-12 * np.abs(b.grad).max())
+            if order == 2:
+                np.testing.assert_allclose(a.hess.data, b.hess.data, rtol=0, atol=1e-12 * np.abs(b.hess.data).max())
+                np.testing.assert_array_equal(a.hess.indices, b.hess.indices)
