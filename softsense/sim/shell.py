@@ -98,6 +98,7 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 BACKENDS = ("auto", "numba", "numpy")  # energy backends, see shell_energy
+LINEAR_SOLVERS = ("auto", "qdldl", "superlu")  # see SolverOptions.linear_solver
 
 
 # ----------------------------------------------------------------------------- material
@@ -230,6 +231,11 @@ class _Pattern(NamedTuple):
     # (C, M, 144) int64 CSR slot of entry (a, i, b, j) of each contact node's block with each of its
     # candidate triangles (nnz = dump slot: a fixed DOF), for softsense.sim._contact_kernels
     sc_slots: np.ndarray | None = None
+    # the upper triangle in CSC (= the lower triangle of the symmetric CSR): data = csr_data[upper_sel]
+    upper_sel: np.ndarray | None = None  # (nnz_u,) int64
+    upper_indptr: np.ndarray | None = None  # (n_free + 1,) int64
+    upper_indices: np.ndarray | None = None  # (nnz_u,) int64
+    upper_diag: np.ndarray | None = None  # (n_free,) int64 position of each diagonal entry in upper_sel
 
 
 class ShellState(NamedTuple):
@@ -281,6 +287,14 @@ class SolverOptions:
         residual at least by this factor (0 < c < 1; 0.5 is a good trade at 100 Hz frame rates)
     energy_backend : ``"auto"``, ``"numba"`` or ``"numpy"``: where the energies, gradients and
         Hessians are evaluated (see :func:`shell_energy`; results agree to rounding)
+    linear_solver : ``"auto"``, ``"qdldl"`` or ``"superlu"``: how the Newton systems of pressure
+        control are factorised. ``"qdldl"`` is a sparse LDL^T (the ``qdldl`` package; its
+        fill-reducing ordering and elimination tree computed once per model and reused, the
+        factorisation refilled in place) whose every factorisation is checked by its residual
+        and replaced by SuperLU where it is not accurate (e.g. a near-singular, indefinite
+        shifted Hessian); ``"superlu"`` always uses SuperLU (scipy.sparse.linalg.splu, partial
+        pivoting); ``"auto"`` = qdldl when importable. Volume control (a bordered, indefinite
+        KKT system) always uses SuperLU. Both give the same Newton steps to rounding.
     """
 
     rtol_force: float = 1e-6
@@ -291,6 +305,7 @@ class SolverOptions:
     bending_hessian: str = "exact"
     chord_contraction: float = 0.5
     energy_backend: str = "auto"
+    linear_solver: str = "auto"
 
     def __post_init__(self) -> None:
         if not (self.rtol_force > 0 and self.rtol_volume > 0):
@@ -299,6 +314,8 @@ class SolverOptions:
             raise ConfigError("max_iter and max_substeps must be >= 1")
         if self.dt < 0:
             raise ConfigError("dt must be >= 0")
+        if self.linear_solver not in LINEAR_SOLVERS:
+            raise ConfigError(f"linear_solver must be one of {list(LINEAR_SOLVERS)}, got {self.linear_solver!r}")
         if not 0 < self.chord_contraction < 1:
             raise ConfigError("chord_contraction must be in (0, 1)")
         if self.energy_backend not in BACKENDS:
@@ -571,7 +588,22 @@ def _build_pattern(model: ShellModel) -> _Pattern:
     return _Pattern(slot_all, indptr, uc.astype(np.int64), len(uniq), nf, diag_slot, fidx, cav_active,
                     tuple(_elem_dofs(c).ravel() for c in model.cavities), _elem_dofs(model.triangles).ravel(),
                     _elem_dofs(model.hinges).ravel(), np.ascontiguousarray(cav_faces), face_off, act_rows, act_off,
-                    sections, uniq, sc_slots)
+                    sections, uniq, sc_slots, *_upper_view(indptr, uc.astype(np.int64), nf))
+
+
+def _upper_view(indptr: np.ndarray, indices: np.ndarray, nf: int):
+    """(upper_sel, upper_indptr, upper_indices, upper_diag) of a symmetric CSR pattern with
+    sorted rows and every diagonal entry (see :class:`_Pattern`): row r's entries with column
+    <= r are column r of the upper triangle in CSC, its diagonal last."""
+    rows = np.repeat(np.arange(nf), np.diff(indptr))
+    keep = indices <= rows
+    sel = np.nonzero(keep)[0].astype(np.int64)
+    uptr = np.concatenate([[0], np.cumsum(np.bincount(rows[keep], minlength=nf))]).astype(np.int64)
+    uind = indices[keep].astype(np.int64)
+    diag = uptr[1:] - 1
+    if nf and not np.array_equal(uind[diag], np.arange(nf)):
+        raise AssertionError("internal: the Hessian pattern lacks a diagonal entry")
+    return sel, uptr, uind, diag
 
 
 def shell_rest_state(model: ShellModel) -> ShellState:
@@ -1115,6 +1147,48 @@ def _factor(A: sp.spmatrix):
         return None
 
 
+def _qdldl_module(choice: str):
+    """The qdldl module for ``SolverOptions.linear_solver`` (None = SuperLU)."""
+    if choice == "superlu":
+        return None
+    try:
+        import qdldl
+    except ImportError:
+        if choice == "qdldl":
+            raise ConfigError("linear_solver='qdldl' needs the qdldl package (pip install qdldl)") from None
+        return None
+    return qdldl
+
+
+def _factor_ldl(qd, pat: _Pattern, data: np.ndarray, dshift: float, spare, rhs: np.ndarray):
+    """LDL^T of the free-DOF Hessian (CSR data ``data (nnz,)``, diagonal raised by ``dshift``)
+    with qdldl, refilling ``spare`` (a qdldl.Solver of this pattern, or None: a new one).
+    Returns (the solver, the solution of ``rhs``), or (None, None) when the factorisation fails
+    or its solution's residual is not at rounding level (the caller then uses SuperLU)."""
+    n = pat.n_free
+    d = data[pat.upper_sel]
+    if dshift:
+        d[pat.upper_diag] += dshift
+    U = sp.csc_matrix((d, pat.upper_indices, pat.upper_indptr), shape=(n, n))
+    try:
+        if spare is None:
+            solver = qd.Solver(U, upper=True)
+        else:
+            spare.update(U, upper=True)
+            solver = spare
+        sol = solver.solve(rhs)
+    except (ValueError, RuntimeError):
+        return None, None
+    if not np.all(np.isfinite(sol)):
+        return None, None
+    A = _csr(pat, data)
+    r = A @ sol + dshift * sol - rhs
+    amax = float(np.max(np.abs(data))) + abs(dshift)
+    if float(np.max(np.abs(r))) > 1e-9 * (amax * float(np.max(np.abs(sol))) + float(np.max(np.abs(rhs)))):
+        return None, None
+    return solver, sol
+
+
 def _lu_solve(lu, rhs: np.ndarray) -> np.ndarray | None:
     if lu is None:
         return None
@@ -1135,10 +1209,12 @@ class SolverCache:
     def __init__(self) -> None:
         self.key: tuple | None = None
         self.lu = None
+        self.spare = None  # a qdldl.Solver of this model's pattern, not in use (refilled by the next factorisation)
 
     def clear(self) -> None:
         self.key = None
         self.lu = None
+        self.spare = None
 
 
 def _newton(model: ShellModel, x0: np.ndarray, p0: np.ndarray, vtarget: np.ndarray,
@@ -1166,6 +1242,10 @@ def _newton(model: ShellModel, x0: np.ndarray, p0: np.ndarray, vtarget: np.ndarr
     shift = 0.0
     key = (id(model), tuple(vc.tolist()), inertia is None)
     lu = cache.lu if cache is not None and cache.key == key else None
+    qd = _qdldl_module(opts.linear_solver) if nvc == 0 else None
+    spare = cache.spare if cache is not None and cache.key == key else None
+    # the qdldl factorisation in use (the cache's / this solve's latest): refilled only once replaced
+    cur = lu if qd is not None and isinstance(lu, qd.Solver) else None
     res_prev = np.inf
     res = np.inf
 
@@ -1244,25 +1324,43 @@ def _newton(model: ShellModel, x0: np.ndarray, p0: np.ndarray, vtarget: np.ndarr
         dscale = dscale or 1.0
         sol = None
         for _ in range(14):
-            Hs = H if shift == 0 else H + sp.diags(np.full(nf, shift * dscale))
-            if nvc:
-                A = sp.bmat([[Hs, sp.csr_matrix(-G)], [sp.csr_matrix(-G.T), None]], format="csc")
-            else:
-                A = Hs
-            lu_try = _factor(A)
-            sol = _lu_solve(lu_try, rhs)
+            lu_try = sol = None
+            if qd is not None:
+                lu_try, sol = _factor_ldl(qd, pat, H.data, shift * dscale, spare, rhs)
+                if lu_try is not None:
+                    spare = None  # in use now
+            if lu_try is None:
+                Hs = H if shift == 0 else H + sp.diags(np.full(nf, shift * dscale))
+                if nvc:
+                    A = sp.bmat([[Hs, sp.csr_matrix(-G)], [sp.csr_matrix(-G.T), None]], format="csc")
+                else:
+                    A = Hs
+                lu_try = _factor(A)
+                sol = _lu_solve(lu_try, rhs)
             ok = sol is not None
             if ok and nvc == 0:
                 d = sol[:nf]
                 ok = float(g @ d) < -1e-12 * np.linalg.norm(g) * np.linalg.norm(d)
             if ok:
                 break
+            if qd is not None and isinstance(lu_try, qd.Solver):
+                spare = lu_try  # rejected: refill it on the next attempt
             shift = max(1e-8, shift * 10)
         else:
             return _Attempt(x, p, False, it, res)
         lu = lu_try if shift == 0 else None
+        if qd is not None:
+            if lu is None:
+                if isinstance(lu_try, qd.Solver):
+                    spare = lu_try  # a shifted factorisation serves this step only
+            else:
+                if cur is not None and cur is not lu:
+                    spare = cur  # the factorisation this one replaces
+                cur = lu if isinstance(lu, qd.Solver) else None
         if cache is not None and lu is not None:
             cache.key, cache.lu = key, lu
+        if cache is not None and cache.key == key:
+            cache.spare = spare
         shift = shift * 0.1 if shift > 1e-8 else 0.0
         d, dp = sol[:nf], sol[nf:]
         slope = float(g @ d) if nvc == 0 else -2.0 * m0

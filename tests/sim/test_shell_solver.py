@@ -238,3 +238,47 @@ def test_energy_backends_agree_in_the_solver():
         np.testing.assert_allclose(out["numba"].volumes, out["numpy"].volumes, rtol=1e-9)
     with pytest.raises(ConfigError):
         SolverOptions(energy_backend="fortran")
+
+
+def test_linear_solvers_agree_and_ldl_falls_back():
+    """qdldl (LDL^T, reused ordering, refilled factorisations) and SuperLU give the same
+    solutions; an inaccurate LDL^T factorisation (singular matrix) is refused, not used."""
+    qdldl = pytest.importorskip("qdldl")
+    import dataclasses
+
+    from softsense.sim.shell import _factor_ldl
+
+    m = _disk_with_floor(0.03, 5, 1e-3, Yeoh(1e5, 5e3, 200.0))
+    st0 = shell_rest_state(m)
+    out = {}
+    for ls in ("superlu", "qdldl"):
+        cache = SolverCache()
+        opts = SolverOptions(rtol_force=1e-9, linear_solver=ls)
+        st = st0
+        for pk in (800.0, 1600.0, 2400.0, 2200.0):  # several steps: chord steps, refills of the spare factor
+            r = shell_step(m, st, ShellInputs(np.array([pk])), opts, cache)
+            assert r.converged
+            st = r.state
+        if ls == "qdldl":
+            assert isinstance(cache.lu, qdldl.Solver)
+            assert cache.spare is None or cache.spare is not cache.lu
+        out[ls] = st
+    np.testing.assert_allclose(out["qdldl"].x, out["superlu"].x, rtol=0, atol=1e-9)
+    # volume control (KKT system) is factorised by SuperLU whatever linear_solver says
+    rv = shell_step(m, st0, ShellInputs(np.array([0.0]), volumes=st0.volumes * 1.3),
+                    SolverOptions(rtol_force=1e-9, linear_solver="qdldl"))
+    assert rv.converged
+    pat = m._pattern
+    rhs = np.ones(pat.n_free)
+    _, sol = _factor_ldl(qdldl, pat, np.zeros(pat.nnz), 0.0, None, rhs)
+    assert sol is None  # the zero matrix: refused
+    from softsense.sim.shell import shell_energy
+
+    H = shell_energy(m, out["qdldl"].x, np.array([2200.0])).hess
+    solver, sol = _factor_ldl(qdldl, pat, H.data, 0.0, None, rhs)
+    np.testing.assert_allclose(H @ sol, rhs, atol=1e-9 * np.abs(rhs).max())
+    s2, sol2 = _factor_ldl(qdldl, pat, np.zeros(pat.nnz), 0.0, solver, rhs)  # a failed refill is reported
+    assert s2 is None and sol2 is None
+    with pytest.raises(ConfigError):
+        SolverOptions(linear_solver="umfpack")
+    assert dataclasses.replace(SolverOptions(), linear_solver="superlu").linear_solver == "superlu"
