@@ -38,15 +38,17 @@ Model
 
 Solver: Newton on the free DOFs with the analytic per-element Hessians (membrane, bending,
 ``-p d2V/dx2``) assembled into scipy.sparse via a precomputed pattern (``np.bincount``),
-sparse LU (SuperLU), a backtracking line search on the energy (pressure control) or on the
-KKT residual (volume control), a diagonal shift when the direction is not a descent direction
+a sparse LDL^T (qdldl, ordering reused, residual-checked) or LU (SuperLU; volume control
+and fallback; ``SolverOptions.linear_solver``), a backtracking line search on the energy
+(pressure control) or on the KKT residual (volume control), a diagonal shift when the direction is not a descent direction
 or the factorisation fails, and substepping of the load increment on failure. Non-convergence
 is always reported in the result (``converged = False``) and the state then returned is the
 last iterate: callers must not write it as data.
 
 Backends: the element loops of :func:`shell_energy` run either in numba kernels
-(``softsense.sim._shell_kernels``, compiled and cached on first use; the default when numba is
-importable and SOFTSENSE_NO_NUMBA is not set; about 10x faster) or in the vectorised numpy
+(``softsense.sim._shell_kernels``; the two-body contact in ``softsense.sim._contact_kernels``;
+compiled and cached on first use; the default when numba is importable and SOFTSENSE_NO_NUMBA
+is not set; about 10x faster) or in the vectorised numpy
 functions of this module (:func:`membrane_energy`, :func:`bending_energy`, ...), which are the
 reference the kernels are tested against. Both give the same energy, gradient and Hessian to
 rounding; ``shell_energy(..., backend=...)`` and ``SolverOptions.energy_backend`` select one.
