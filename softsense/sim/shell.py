@@ -1162,12 +1162,15 @@ def _qdldl_module(choice: str):
     return qdldl
 
 
-def _factor_ldl(qd, pat: _Pattern, data: np.ndarray, dshift: float, spare, rhs: np.ndarray):
-    """LDL^T of the free-DOF Hessian (CSR data ``data (nnz,)``, diagonal raised by ``dshift``)
-    with qdldl, refilling ``spare`` (a qdldl.Solver of this pattern, or None: a new one).
+def _factor_ldl(qd, pat: _Pattern, H: sp.csr_matrix, dshift: float, spare, rhs: np.ndarray):
+    """LDL^T of the free-DOF Hessian ``H`` (CSR on the model's pattern), diagonal raised by
+    ``dshift``, with qdldl, refilling ``spare`` (a qdldl.Solver of this pattern, or None: a new one).
     Returns (the solver, the solution of ``rhs``), or (None, None) when the factorisation fails
     or its solution's residual is not at rounding level (the caller then uses SuperLU)."""
     n = pat.n_free
+    data = H.data
+    if data.shape != (pat.nnz,) or H.shape != (n, n):
+        return None, None
     d = data[pat.upper_sel]
     if dshift:
         d[pat.upper_diag] += dshift
@@ -1183,8 +1186,7 @@ def _factor_ldl(qd, pat: _Pattern, data: np.ndarray, dshift: float, spare, rhs: 
         return None, None
     if not np.all(np.isfinite(sol)):
         return None, None
-    A = _csr(pat, data)
-    r = A @ sol + dshift * sol - rhs
+    r = H @ sol + dshift * sol - rhs
     amax = float(np.max(np.abs(data))) + abs(dshift)
     if float(np.max(np.abs(r))) > 1e-9 * (amax * float(np.max(np.abs(sol))) + float(np.max(np.abs(rhs)))):
         return None, None
@@ -1322,13 +1324,13 @@ def _newton(model: ShellModel, x0: np.ndarray, p0: np.ndarray, vtarget: np.ndarr
         # 2) Newton step with a fresh Hessian, shifted when needed
         H = energy(x, p, 2).hess
         log.debug("refactor at it %d", it)
-        dscale = float(np.mean(np.abs(H.diagonal()))) if nf else 1.0
+        dscale = float(np.mean(np.abs(H.data[pat.diag_slot]))) if nf else 1.0
         dscale = dscale or 1.0
         sol = None
         for _ in range(14):
             lu_try = sol = None
             if qd is not None:
-                lu_try, sol = _factor_ldl(qd, pat, H.data, shift * dscale, spare, rhs)
+                lu_try, sol = _factor_ldl(qd, pat, H, shift * dscale, spare, rhs)
                 if lu_try is not None:
                     spare = None  # in use now
             if lu_try is None:

@@ -270,14 +270,19 @@ def test_linear_solvers_agree_and_ldl_falls_back():
     assert rv.converged
     pat = m._pattern
     rhs = np.ones(pat.n_free)
-    _, sol = _factor_ldl(qdldl, pat, np.zeros(pat.nnz), 0.0, None, rhs)
+    import scipy.sparse as sp
+
+    def csr(data):
+        return sp.csr_matrix((data, pat.indices, pat.indptr), shape=(pat.n_free, pat.n_free))
+
+    _, sol = _factor_ldl(qdldl, pat, csr(np.zeros(pat.nnz)), 0.0, None, rhs)
     assert sol is None  # the zero matrix: refused
     from softsense.sim.shell import shell_energy
 
     H = shell_energy(m, out["qdldl"].x, np.array([2200.0])).hess
-    solver, sol = _factor_ldl(qdldl, pat, H.data, 0.0, None, rhs)
+    solver, sol = _factor_ldl(qdldl, pat, H, 0.0, None, rhs)
     np.testing.assert_allclose(H @ sol, rhs, atol=1e-9 * np.abs(rhs).max())
-    s2, sol2 = _factor_ldl(qdldl, pat, np.zeros(pat.nnz), 0.0, solver, rhs)  # a failed refill is reported
+    s2, sol2 = _factor_ldl(qdldl, pat, csr(np.zeros(pat.nnz)), 0.0, solver, rhs)  # a failed refill is reported
     assert s2 is None and sol2 is None
     with pytest.raises(ConfigError):
         SolverOptions(linear_solver="umfpack")
