@@ -38,15 +38,17 @@ Model
 
 Solver: Newton on the free DOFs with the analytic per-element Hessians (membrane, bending,
 ``-p d2V/dx2``) assembled into scipy.sparse via a precomputed pattern (``np.bincount``),
-sparse LU (SuperLU), a backtracking line search on the energy (pressure control) or on the
-KKT residual (volume control), a diagonal shift when the direction is not a descent direction
+a sparse LDL^T (qdldl, ordering reused, residual-checked) or LU (SuperLU; volume control
+and fallback; ``SolverOptions.linear_solver``), a backtracking line search on the energy
+(pressure control) or on the KKT residual (volume control), a diagonal shift when the direction is not a descent direction
 or the factorisation fails, and substepping of the load increment on failure. Non-convergence
 is always reported in the result (``converged = False``) and the state then returned is the
 last iterate: callers must not write it as data.
 
 Backends: the element loops of :func:`shell_energy` run either in numba kernels
-(``softsense.sim._shell_kernels``, compiled and cached on first use; the default when numba is
-importable and SOFTSENSE_NO_NUMBA is not set; about 10x faster) or in the vectorised numpy
+(``softsense.sim._shell_kernels``; the two-body contact in ``softsense.sim._contact_kernels``;
+compiled and cached on first use; the default when numba is importable and SOFTSENSE_NO_NUMBA
+is not set; about 10x faster) or in the vectorised numpy
 functions of this module (:func:`membrane_energy`, :func:`bending_energy`, ...), which are the
 reference the kernels are tested against. Both give the same energy, gradient and Hessian to
 rounding; ``shell_energy(..., backend=...)`` and ``SolverOptions.energy_backend`` select one.
@@ -98,6 +100,7 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 BACKENDS = ("auto", "numba", "numpy")  # energy backends, see shell_energy
+LINEAR_SOLVERS = ("auto", "qdldl", "superlu")  # see SolverOptions.linear_solver
 
 
 # ----------------------------------------------------------------------------- material
@@ -227,6 +230,14 @@ class _Pattern(NamedTuple):
     cav_active_off: np.ndarray  # (K + 1,) int64
     sections: tuple  # first entry in `slot` of (membrane, bending, cavities, contact, diagonal) blocks
     keys: np.ndarray | None = None  # (nnz,) sorted row * n_free + col of the CSR entries (slot lookup)
+    # (C, M, 144) int64 CSR slot of entry (a, i, b, j) of each contact node's block with each of its
+    # candidate triangles (nnz = dump slot: a fixed DOF), for softsense.sim._contact_kernels
+    sc_slots: np.ndarray | None = None
+    # the upper triangle in CSC (= the lower triangle of the symmetric CSR): data = csr_data[upper_sel]
+    upper_sel: np.ndarray | None = None  # (nnz_u,) int64
+    upper_indptr: np.ndarray | None = None  # (n_free + 1,) int64
+    upper_indices: np.ndarray | None = None  # (nnz_u,) int64
+    upper_diag: np.ndarray | None = None  # (n_free,) int64 position of each diagonal entry in upper_sel
 
 
 class ShellState(NamedTuple):
@@ -278,6 +289,14 @@ class SolverOptions:
         residual at least by this factor (0 < c < 1; 0.5 is a good trade at 100 Hz frame rates)
     energy_backend : ``"auto"``, ``"numba"`` or ``"numpy"``: where the energies, gradients and
         Hessians are evaluated (see :func:`shell_energy`; results agree to rounding)
+    linear_solver : ``"auto"``, ``"qdldl"`` or ``"superlu"``: how the Newton systems of pressure
+        control are factorised. ``"qdldl"`` is a sparse LDL^T (the ``qdldl`` package; its
+        fill-reducing ordering and elimination tree computed once per model and reused, the
+        factorisation refilled in place) whose every factorisation is checked by its residual
+        and replaced by SuperLU where it is not accurate (e.g. a near-singular, indefinite
+        shifted Hessian); ``"superlu"`` always uses SuperLU (scipy.sparse.linalg.splu, partial
+        pivoting); ``"auto"`` = qdldl when importable. Volume control (a bordered, indefinite
+        KKT system) always uses SuperLU. Both give the same Newton steps to rounding.
     """
 
     rtol_force: float = 1e-6
@@ -288,6 +307,7 @@ class SolverOptions:
     bending_hessian: str = "exact"
     chord_contraction: float = 0.5
     energy_backend: str = "auto"
+    linear_solver: str = "auto"
 
     def __post_init__(self) -> None:
         if not (self.rtol_force > 0 and self.rtol_volume > 0):
@@ -296,6 +316,8 @@ class SolverOptions:
             raise ConfigError("max_iter and max_substeps must be >= 1")
         if self.dt < 0:
             raise ConfigError("dt must be >= 0")
+        if self.linear_solver not in LINEAR_SOLVERS:
+            raise ConfigError(f"linear_solver must be one of {list(LINEAR_SOLVERS)}, got {self.linear_solver!r}")
         if not 0 < self.chord_contraction < 1:
             raise ConfigError("chord_contraction must be in (0, 1)")
         if self.energy_backend not in BACKENDS:
@@ -552,10 +574,38 @@ def _build_pattern(model: ShellModel) -> _Pattern:
     act_rows = (np.concatenate([a + o for a, o in zip(cav_active, face_off[:-1])]) if nk
                 else np.zeros(0)).astype(np.int64)
     act_off = np.concatenate([[0], np.cumsum([len(a) for a in cav_active])]).astype(np.int64)
+    sc_slots = np.zeros((0, 1, 144), np.int64)
+    if len(model.sc_nodes):
+        nc, m = model.sc_cands.shape[:2]
+        quad = np.concatenate([np.broadcast_to(model.sc_nodes[:, None, None], (nc, m, 1)), model.sc_cands], 2)
+        fi = fidx[(3 * quad[..., None] + np.arange(3)).reshape(nc, m, 12)]  # (C, M, 12)
+        rr = np.repeat(fi, 12, axis=2)
+        cc = np.tile(fi, (1, 1, 12))
+        ok = (rr >= 0) & (cc >= 0)
+        kk = np.where(ok, rr * nf + cc, 0)
+        pos = np.minimum(np.searchsorted(uniq, kk), len(uniq) - 1)
+        if not np.all(uniq[pos][ok] == kk[ok]):
+            raise AssertionError("internal: a surface-contact Hessian entry is missing from the pattern")
+        sc_slots = np.ascontiguousarray(np.where(ok, pos, len(uniq)).astype(np.int64))
     return _Pattern(slot_all, indptr, uc.astype(np.int64), len(uniq), nf, diag_slot, fidx, cav_active,
                     tuple(_elem_dofs(c).ravel() for c in model.cavities), _elem_dofs(model.triangles).ravel(),
                     _elem_dofs(model.hinges).ravel(), np.ascontiguousarray(cav_faces), face_off, act_rows, act_off,
-                    sections, uniq)
+                    sections, uniq, sc_slots, *_upper_view(indptr, uc.astype(np.int64), nf))
+
+
+def _upper_view(indptr: np.ndarray, indices: np.ndarray, nf: int):
+    """(upper_sel, upper_indptr, upper_indices, upper_diag) of a symmetric CSR pattern with
+    sorted rows and every diagonal entry (see :class:`_Pattern`): row r's entries with column
+    <= r are column r of the upper triangle in CSC, its diagonal last."""
+    rows = np.repeat(np.arange(nf), np.diff(indptr))
+    keep = indices <= rows
+    sel = np.nonzero(keep)[0].astype(np.int64)
+    uptr = np.concatenate([[0], np.cumsum(np.bincount(rows[keep], minlength=nf))]).astype(np.int64)
+    uind = indices[keep].astype(np.int64)
+    diag = uptr[1:] - 1
+    if nf and not np.array_equal(uind[diag], np.arange(nf)):
+        raise AssertionError("internal: the Hessian pattern lacks a diagonal entry")
+    return sel, uptr, uind, diag
 
 
 def shell_rest_state(model: ShellModel) -> ShellState:
@@ -786,14 +836,40 @@ def _candidate_coords(model: ShellModel, x: np.ndarray):
     return P, e1, e2, det, l1, l2, score
 
 
+def _contact_module(backend: str = "auto"):
+    """softsense.sim._contact_kernels for ``backend`` (as :func:`shell_energy`'s), or None for numpy."""
+    if _energy_backend(backend) is None:
+        return None
+    return kernel_module("softsense.sim._contact_kernels")
+
+
+def _select_numba(kc, model: ShellModel, x: np.ndarray, previous: np.ndarray | None, keep_tol: float):
+    nc = len(model.sc_nodes)
+    sel = np.empty(nc, np.int64)
+    best = np.empty(nc)
+    prev = _NO_SEL if previous is None else np.ascontiguousarray(previous, dtype=np.int64)
+    if previous is not None and prev.shape != (nc,):
+        raise ConfigError(f"previous selection must be ({nc},), got {prev.shape}")
+    kc.select_kernel(np.ascontiguousarray(x, dtype=np.float64), model.sc_nodes, model.sc_cands, model.sc_valid,
+                     prev, previous is not None, float(keep_tol), sel, best)
+    return sel, best
+
+
+_NO_SEL = np.zeros(0, np.int64)
+
+
 def surface_selection(model: ShellModel, x: np.ndarray, previous: np.ndarray | None = None,
-                      keep_tol: float = 1e-6) -> np.ndarray:
+                      keep_tol: float = 1e-6, backend: str = "auto") -> np.ndarray:
     """(C,) int64: the candidate triangle under each contact node at ``x (N, 3)`` m (the one
     containing its (x, y), else the nearest in barycentric terms). With ``previous``, a node
     keeps its triangle while it is still inside it up to ``keep_tol`` (barycentric units): at a
-    vertex or an edge the choice then does not flip back and forth between Newton iterations."""
+    vertex or an edge the choice then does not flip back and forth between Newton iterations.
+    ``backend`` : as :func:`shell_energy`'s (numba kernel or the numpy reference; identical)."""
     if not len(model.sc_nodes):
         return np.zeros(0, np.int64)
+    kc = _contact_module(backend)
+    if kc is not None:
+        return _select_numba(kc, model, x, previous, keep_tol)[0]
     score = _candidate_coords(model, np.asarray(x, dtype=np.float64))[-1]
     best = np.argmax(score, axis=1)
     if previous is not None:
@@ -829,12 +905,15 @@ def _surface_geometry(model: ShellModel, x: np.ndarray, selection: np.ndarray | 
     return gap, pen, act, u, nodes
 
 
-def surface_inside(model: ShellModel, x: np.ndarray) -> np.ndarray:
+def surface_inside(model: ShellModel, x: np.ndarray, backend: str = "auto") -> np.ndarray:
     """(C,) float64: for each surface-contact node, the least barycentric weight of its (x, y) in
     the best candidate triangle at ``x (N, 3)`` m: >= 0 when some candidate lies under it, < 0
     when it slid off all of them (its contact then extrapolates the nearest one)."""
     if not len(model.sc_nodes):
         return np.zeros(0)
+    kc = _contact_module(backend)
+    if kc is not None:
+        return _select_numba(kc, model, x, None, 0.0)[1]
     return _candidate_coords(model, np.asarray(x, dtype=np.float64))[-1].max(axis=1)
 
 
@@ -1038,12 +1117,14 @@ def _shell_energy_numba(kn, model: ShellModel, x: np.ndarray, pressures: np.ndar
                               c(model.contact_points), c(model.contact_normals), c(ka), order, g, data, slot, sec[3],
                               sec[4])
     if len(model.sc_nodes):
-        ep, gp, hp = surface_contact_terms(model, x, order, contact_selection)
-        energy += ep
-        if gp is not None:
-            g += gp.reshape(-1)
-        if hp is not None:
-            data += np.bincount(hp[0], weights=hp[1], minlength=len(data))
+        kc = kernel_module("softsense.sim._contact_kernels")
+        sel = (_select_numba(kc, model, x, None, 0.0)[0] if contact_selection is None
+               else np.ascontiguousarray(contact_selection, dtype=np.int64))
+        if sel.shape != (len(model.sc_nodes),):
+            raise ConfigError(f"contact_selection must be ({len(model.sc_nodes)},), got {sel.shape}")
+        energy += kc.contact_kernel(x, model.sc_nodes, model.sc_cands, sel, float(model.sc_offset), c(model.sc_ka),
+                                    bool(model.sc_bonded), order, g, data, pat.sc_slots,
+                                    np.empty(len(model.sc_nodes)))
     hess = _csr(pat, data[: pat.nnz]) if order >= 2 else None
     return EnergyTerms(float(energy), g.reshape(n, 3), hess, vols, vg)
 
@@ -1068,6 +1149,50 @@ def _factor(A: sp.spmatrix):
         return None
 
 
+def _qdldl_module(choice: str):
+    """The qdldl module for ``SolverOptions.linear_solver`` (None = SuperLU)."""
+    if choice == "superlu":
+        return None
+    try:
+        import qdldl
+    except ImportError:
+        if choice == "qdldl":
+            raise ConfigError("linear_solver='qdldl' needs the qdldl package (pip install qdldl)") from None
+        return None
+    return qdldl
+
+
+def _factor_ldl(qd, pat: _Pattern, H: sp.csr_matrix, dshift: float, spare, rhs: np.ndarray):
+    """LDL^T of the free-DOF Hessian ``H`` (CSR on the model's pattern), diagonal raised by
+    ``dshift``, with qdldl, refilling ``spare`` (a qdldl.Solver of this pattern, or None: a new one).
+    Returns (the solver, the solution of ``rhs``), or (None, None) when the factorisation fails
+    or its solution's residual is not at rounding level (the caller then uses SuperLU)."""
+    n = pat.n_free
+    data = H.data
+    if data.shape != (pat.nnz,) or H.shape != (n, n):
+        return None, None
+    d = data[pat.upper_sel]
+    if dshift:
+        d[pat.upper_diag] += dshift
+    U = sp.csc_matrix((d, pat.upper_indices, pat.upper_indptr), shape=(n, n))
+    try:
+        if spare is None:
+            solver = qd.Solver(U, upper=True)
+        else:
+            spare.update(U, upper=True)
+            solver = spare
+        sol = solver.solve(rhs)
+    except (ValueError, RuntimeError):
+        return None, None
+    if not np.all(np.isfinite(sol)):
+        return None, None
+    r = H @ sol + dshift * sol - rhs
+    amax = float(np.max(np.abs(data))) + abs(dshift)
+    if float(np.max(np.abs(r))) > 1e-9 * (amax * float(np.max(np.abs(sol))) + float(np.max(np.abs(rhs)))):
+        return None, None
+    return solver, sol
+
+
 def _lu_solve(lu, rhs: np.ndarray) -> np.ndarray | None:
     if lu is None:
         return None
@@ -1088,10 +1213,12 @@ class SolverCache:
     def __init__(self) -> None:
         self.key: tuple | None = None
         self.lu = None
+        self.spare = None  # a qdldl.Solver of this model's pattern, not in use (refilled by the next factorisation)
 
     def clear(self) -> None:
         self.key = None
         self.lu = None
+        self.spare = None
 
 
 def _newton(model: ShellModel, x0: np.ndarray, p0: np.ndarray, vtarget: np.ndarray,
@@ -1119,11 +1246,15 @@ def _newton(model: ShellModel, x0: np.ndarray, p0: np.ndarray, vtarget: np.ndarr
     shift = 0.0
     key = (id(model), tuple(vc.tolist()), inertia is None)
     lu = cache.lu if cache is not None and cache.key == key else None
+    qd = _qdldl_module(opts.linear_solver) if nvc == 0 else None
+    spare = cache.spare if cache is not None and cache.key == key else None
+    # the qdldl factorisation in use (the cache's / this solve's latest): refilled only once replaced
+    cur = lu if qd is not None and isinstance(lu, qd.Solver) else None
     res_prev = np.inf
     res = np.inf
 
     has_sc = len(model.sc_nodes) > 0
-    sel = surface_selection(model, x) if has_sc else None
+    sel = surface_selection(model, x, backend=opts.energy_backend) if has_sc else None
     switches = np.zeros(len(model.sc_nodes), np.int64)
 
     def energy(xt, pt, order):
@@ -1151,7 +1282,7 @@ def _newton(model: ShellModel, x0: np.ndarray, p0: np.ndarray, vtarget: np.ndarr
     t = energy(x, p, 1)
     for it in range(1, opts.max_iter + 1):
         if has_sc:  # re-select the surface under each contact node; frozen within the iteration
-            new = surface_selection(model, x, sel)
+            new = surface_selection(model, x, sel, backend=opts.energy_backend)
             # a node pressed into a crease (a valley of the piecewise-linear surface) would flip
             # between the two faces forever: after two flips it keeps its face for this solve
             # (it then rests on that face's plane extended a little past the crease)
@@ -1193,29 +1324,47 @@ def _newton(model: ShellModel, x0: np.ndarray, p0: np.ndarray, vtarget: np.ndarr
         # 2) Newton step with a fresh Hessian, shifted when needed
         H = energy(x, p, 2).hess
         log.debug("refactor at it %d", it)
-        dscale = float(np.mean(np.abs(H.diagonal()))) if nf else 1.0
+        dscale = float(np.mean(np.abs(H.data[pat.diag_slot]))) if nf else 1.0
         dscale = dscale or 1.0
         sol = None
         for _ in range(14):
-            Hs = H if shift == 0 else H + sp.diags(np.full(nf, shift * dscale))
-            if nvc:
-                A = sp.bmat([[Hs, sp.csr_matrix(-G)], [sp.csr_matrix(-G.T), None]], format="csc")
-            else:
-                A = Hs
-            lu_try = _factor(A)
-            sol = _lu_solve(lu_try, rhs)
+            lu_try = sol = None
+            if qd is not None:
+                lu_try, sol = _factor_ldl(qd, pat, H, shift * dscale, spare, rhs)
+                if lu_try is not None:
+                    spare = None  # in use now
+            if lu_try is None:
+                Hs = H if shift == 0 else H + sp.diags(np.full(nf, shift * dscale))
+                if nvc:
+                    A = sp.bmat([[Hs, sp.csr_matrix(-G)], [sp.csr_matrix(-G.T), None]], format="csc")
+                else:
+                    A = Hs
+                lu_try = _factor(A)
+                sol = _lu_solve(lu_try, rhs)
             ok = sol is not None
             if ok and nvc == 0:
                 d = sol[:nf]
                 ok = float(g @ d) < -1e-12 * np.linalg.norm(g) * np.linalg.norm(d)
             if ok:
                 break
+            if qd is not None and isinstance(lu_try, qd.Solver):
+                spare = lu_try  # rejected: refill it on the next attempt
             shift = max(1e-8, shift * 10)
         else:
             return _Attempt(x, p, False, it, res)
         lu = lu_try if shift == 0 else None
+        if qd is not None:
+            if lu is None:
+                if isinstance(lu_try, qd.Solver):
+                    spare = lu_try  # a shifted factorisation serves this step only
+            else:
+                if cur is not None and cur is not lu:
+                    spare = cur  # the factorisation this one replaces
+                cur = lu if isinstance(lu, qd.Solver) else None
         if cache is not None and lu is not None:
             cache.key, cache.lu = key, lu
+        if cache is not None and cache.key == key:
+            cache.spare = spare
         shift = shift * 0.1 if shift > 1e-8 else 0.0
         d, dp = sol[:nf], sol[nf:]
         slope = float(g @ d) if nvc == 0 else -2.0 * m0
