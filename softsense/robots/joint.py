@@ -120,6 +120,31 @@ class JointSim:
                 return self._solve_shell(np.asarray(pressures, dtype=np.float64))
         return bool(res.converged)
 
+    def step_frames(self, pressures: np.ndarray, payload: np.ndarray, force: np.ndarray, force_point: np.ndarray,
+                    dts: np.ndarray) -> tuple[np.ndarray, np.ndarray, tuple[np.ndarray, np.ndarray]]:
+        """K calls of :meth:`step` (then :meth:`markers` and the optics table row) in a row.
+
+        pressures : (K, 3) Pa; payload : (K,) kg; force : (K, 3) N; force_point : (3,) m; dts : (K,) s.
+        Returns converged (K,) bool, markers (K, 6, 3) m robot frame, and the table rows: bellows
+        twists (K, 3, 6) and top-frame poses (K, 4, 4) (``softsense.synth.tables.table_row``),
+        each as it would be read after that frame's ``step``. The reduced meshes run the frames
+        in one compiled loop (:func:`softsense.sim.joint.step_frames`); the shell meshes frame by frame.
+        """
+        J = self._J
+        if self.mesh_mode == "shell":
+            K = len(pressures)
+            ok = np.zeros(K, dtype=bool)
+            q, R = np.empty((K, 6)), np.empty((K, 3, 3))
+            for j in range(K):
+                ok[j] = self.step(pressures[j], float(payload[j]), force[j], force_point, float(dts[j]))
+                q[j], R[j] = self.state.q, self.state.R
+        else:
+            run = J.step_frames(self.model, self.state, pressures, payload, force, force_point, dts)
+            self.state = run.state
+            ok, q, R = run.converged, run.q, run.R
+        return ok, J.joint_marker_positions_batch(self.model, q, R), (J.bellows_twists_batch(self.model, q),
+                                                                      _poses(q, R))
+
     def markers(self) -> np.ndarray:
         return self._J.joint_marker_positions(self.model, self.state)
 
@@ -133,6 +158,15 @@ class JointSim:
         T[:3, :3] = self.state.R
         T[:3, 3] = self.state.p
         return {"top": T}
+
+
+def _poses(q: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """(K, 4, 4) top-frame poses from q (K, 6) and R (K, 3, 3) (as :meth:`JointSim.poses`)."""
+    T = np.zeros((len(q), 4, 4))
+    T[:, :3, :3] = R
+    T[:, :3, 3] = q[:, 3:6]
+    T[:, 3, 3] = 1.0
+    return T
 
 
 @register_kind

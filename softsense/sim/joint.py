@@ -61,10 +61,14 @@ __all__ = [
     "joint_chamber_meshes",
     "joint_state_from_q",
     "step",
+    "step_frames",
+    "FrameRun",
     "solve_equilibrium",
     "joint_energy",
     "joint_gradient",
     "bellows_twists",
+    "bellows_twists_batch",
+    "joint_marker_positions_batch",
     "bellows_lengths",
     "joint_marker_positions",
     "JointRun",
@@ -1523,6 +1527,137 @@ def _k_dyn_solve(x, v, bax, bbe, ref_e, ref_b, wmax, beta, tau, P, Pm, pr0, pr1,
     return True, total_it, res, lam, active
 
 
+def _k_rotmat(w, R):
+    """exp(w) into R (3, 3): the same expressions as :func:`_rotvec_matrix` (scalar code)."""
+    w0, w1, w2 = w[0], w[1], w[2]
+    a, b, _, _, _ = _k_coeffs(w0 * w0 + w1 * w1 + w2 * w2)
+    R[0, 0] = 1 - b * (w1 * w1 + w2 * w2)
+    R[0, 1] = -a * w2 + b * w0 * w1
+    R[0, 2] = a * w1 + b * w0 * w2
+    R[1, 0] = a * w2 + b * w0 * w1
+    R[1, 1] = 1 - b * (w0 * w0 + w2 * w2)
+    R[1, 2] = -a * w0 + b * w1 * w2
+    R[2, 0] = -a * w1 + b * w0 * w2
+    R[2, 1] = a * w0 + b * w1 * w2
+    R[2, 2] = 1 - b * (w0 * w0 + w1 * w1)
+
+
+def _k_run_frames(a, b, PR, MP, F, DT, fpt, x6, qdot, pend, prate, bax, bbe, ref_e, ref_b, wmax, R, sc, prev_pr,
+                  prev_f, beta, tau, P0, Pm0, S0, C, out_q, out_R, out_ok, out_res, out_it):
+    """Dynamic steps of frames a .. b-1 in a row (``_dyn_step`` with dt > 0 and the compiled solve,
+    ``_dyn_solve_fast``, per frame), the state updated in place.
+
+    PR (T, 3) Pa, MP (T,) kg, F (T, 3) N, DT (T,) s > 0: the frames' inputs; fpt (3,) push point;
+    state: x6 (6,) (rotvec, p), qdot (6,), pend, prate (3,) payload position and rate, bax (K, 3),
+    bbe (K, 2), ref_e (3,), ref_b (2,), wmax (3,), R (3, 3) = exp(rotvec), sc (3,) = cable
+    tension, cable taut, pend valid (0: ``pend`` must be set to the hanging position before a
+    frame with the pendulum swinging); prev_pr, prev_f (3,) the state's inputs; beta, tau,
+    P0, Pm0, S0 : ``_dyn_cache``; C (13,) = top mass, top COM (3), payload COM (3), gravity (3),
+    pendulum, inertia, max substep.
+    Per frame j into out_q (T, 6), out_R (T, 3, 3) (the state after the frame: unchanged where
+    it did not converge), out_ok (T,), out_res (T,) last residual, out_it (T,) iterations.
+    Returns the frame where it stopped: b when done, or j < b when frame j needs ``pend`` set.
+    """
+    K = beta.shape[0]
+    for j in range(a, b):
+        m = MP[j]
+        dt = DT[j]
+        pendj = C[10] != 0.0 and m > 0
+        if pendj and sc[2] == 0.0:
+            return j
+        n_sub = max(1, int(np.ceil(dt / C[12] - 1e-9))) if C[11] != 0.0 else 1
+        m_pay = 0.0 if pendj else m  # _load_terms
+        mt = C[0] + m_pay
+        P = P0.copy()
+        for i in range(3):
+            if mt <= 0:
+                P[33 + i] = 0.0 * C[7 + i]
+                P[39 + i] = 0.0
+            else:
+                P[33 + i] = mt * C[7 + i]
+                P[39 + i] = (C[0] * C[1 + i] + m_pay * C[4 + i]) / mt
+            P[42 + i] = fpt[i]
+        if pendj:
+            P[68] = 1.0
+            for i in range(3):
+                P[70 + i] = m * C[7 + i]
+        Pm = Pm0.copy()
+        Pm[16] = m
+        Pm[17] = 1.0 if pendj else 0.0
+        n = 9 if pendj else 6
+        xs = np.empty(n)
+        vs = np.empty(n)
+        total_it = 0
+        res = np.inf
+        ok = False
+        lam = 0.0
+        act = False
+        tries = 0
+        while tries < 4:
+            for i in range(6):
+                xs[i] = x6[i]
+                vs[i] = qdot[i]
+            if pendj:
+                for i in range(3):
+                    xs[6 + i] = pend[i]
+                    vs[6 + i] = prate[i]
+            S = S0.copy()
+            S[3] = 1.0 if pendj else 0.0
+            S[6] = m
+            S[8] = n_sub
+            S[9] = dt
+            S[11] = sc[1]
+            Pt = P.copy()
+            bax_ = bax.copy()
+            bbe_ = bbe.copy()
+            re_ = ref_e.copy()
+            rb_ = ref_b.copy()
+            wm_ = wmax.copy()
+            ok, it, res, lam, act = _k_dyn_solve(xs, vs, bax_, bbe_, re_, rb_, wm_, beta, tau, Pt, Pm, prev_pr, PR[j],
+                                                 prev_f, F[j], S)
+            total_it += it
+            if ok:
+                break
+            n_sub *= 2
+            tries += 1
+        if ok:
+            for i in range(6):
+                x6[i] = xs[i]
+                qdot[i] = vs[i]
+            if pendj:
+                for i in range(3):
+                    pend[i] = xs[6 + i]
+                    prate[i] = vs[6 + i]
+            else:  # the (massless) link hangs below the pivot: set from x6 where needed
+                sc[2] = 0.0
+                for i in range(3):
+                    prate[i] = vs[3 + i]
+            for i in range(K):
+                for k in range(3):
+                    bax[i, k] = bax_[i, k]
+                for k in range(2):
+                    bbe[i, k] = bbe_[i, k]
+            for i in range(3):
+                ref_e[i] = re_[i]
+                wmax[i] = wm_[i]
+                prev_pr[i] = PR[j, i]
+                prev_f[i] = F[j, i]
+            ref_b[0] = rb_[0]
+            ref_b[1] = rb_[1]
+            sc[0] = lam
+            sc[1] = 1.0 if act else 0.0
+            _k_rotmat(x6, R)
+        out_ok[j] = ok
+        out_res[j] = res
+        out_it[j] = total_it
+        for i in range(6):
+            out_q[j, i] = x6[i]
+        for i in range(3):
+            for k in range(3):
+                out_R[j, i, k] = R[i, k]
+    return b
+
+
 _FAST: dict[str, Any] = {}
 
 
@@ -1547,12 +1682,13 @@ def _fast_kernels() -> dict[str, Any] | None:
     for name in _KERNELS:
         g[name] = jit(g[name])
     _FAST.update(grad=g["_k_grad"], grad_hess=g["_k_grad_hess"], newton=g["_k_newton"], rubber=g["_k_rubber"],
-                 mass=g["_k_mass"], dyn_solve=g["_k_dyn_solve"])
+                 mass=g["_k_mass"], dyn_solve=g["_k_dyn_solve"], rotmat=g["_k_rotmat"],
+                 run_frames=g["_k_run_frames"])
     return _FAST
 
 
 _KERNELS = ("_k_coeffs", "_k_norm", "_k_grad", "_k_grad_hess", "_k_newton", "_k_rotjac", "_k_rubber", "_k_mass",
-            "_k_dyn_solve")
+            "_k_dyn_solve", "_k_rotmat", "_k_run_frames")
 
 
 def joint_state_from_q(model: JointModel, q: np.ndarray, inputs: JointInputs, cable_tension: float = 0.0,
@@ -1979,6 +2115,103 @@ def _dyn_step(model: JointModel, state: JointState, inputs: JointInputs, dt: flo
     return StepResult(state, False, total_it, float(last_res), n_sub // 2)
 
 
+class FrameRun(NamedTuple):
+    """States after each of K steps of :func:`step_frames`.
+
+    converged : (K,) bool; q : (K, 6) float64 (rotvec rad, p m) and R : (K, 3, 3) the top frame
+    after each step (the previous state where it did not converge); state : the last state.
+    """
+
+    converged: np.ndarray
+    q: np.ndarray
+    R: np.ndarray
+    state: JointState
+
+
+def step_frames(model: JointModel, state: JointState, pressures: np.ndarray, payload_kg: np.ndarray,
+                force: np.ndarray, force_point: np.ndarray, dts: np.ndarray) -> FrameRun:
+    """K calls of :func:`step` in a row, each from the state the previous one left.
+
+    pressures : (K, 3) float64 Pa; payload_kg : (K,) kg; force : (K, 3) N, robot frame;
+    force_point : (3,) m, top-frame coordinates (the same for all frames); dts : (K,) s.
+    The same states as ``step`` frame by frame (bit for bit: tested); with the history effects
+    on, numba installed and every dt > 0, the frames run in one compiled loop (no per-frame
+    Python), else frame by frame. Inputs out of range raise ConfigError before any step.
+    """
+    PR = np.ascontiguousarray(pressures, dtype=np.float64).reshape(-1, 3)
+    Kf = len(PR)
+    MP = np.ascontiguousarray(np.broadcast_to(np.asarray(payload_kg, dtype=np.float64), (Kf,)))
+    F = np.ascontiguousarray(force, dtype=np.float64).reshape(Kf, 3)
+    X = np.ascontiguousarray(force_point, dtype=np.float64).reshape(3)
+    DT = np.ascontiguousarray(np.broadcast_to(np.asarray(dts, dtype=np.float64), (Kf,)))
+    fast = _fast_kernels() if model.dynamics.enabled else None
+    if fast is None or Kf == 0 or not np.all(DT > 0) or not np.all(np.isfinite(DT)):
+        return _step_frames_loop(model, state, PR, MP, F, X, DT)
+    for j in range(Kf):  # the checks of _dyn_step, all before the first step
+        _check_inputs(model, JointInputs(PR[j], float(MP[j]), F[j], X))
+    hist = state.hist if state.hist is not None else _initial_history(model, state)
+    c = _dyn_cache(model)
+    Dm = model.dynamics
+    x6 = np.ascontiguousarray(state.q, dtype=np.float64).copy()
+    qdot = np.array(hist.qdot, dtype=np.float64)
+    pend = np.array(hist.pend, dtype=np.float64)
+    prate = np.array(hist.pend_rate, dtype=np.float64)
+    bax = np.ascontiguousarray(hist.branch_ax, dtype=np.float64).copy()
+    bbe = np.ascontiguousarray(hist.branch_bend, dtype=np.float64).copy()
+    ref_e = np.array(hist.ref_strain, dtype=np.float64)
+    ref_b = np.array(hist.ref_bend, dtype=np.float64)
+    wmax = np.array(hist.wmax, dtype=np.float64)
+    R = np.ascontiguousarray(state.R, dtype=np.float64).copy()
+    sc = np.array([float(state.cable_tension), 1.0 if state.cable_taut else 0.0, 1.0])
+    prev = _normalise_inputs(state.inputs)
+    prev_pr, prev_f = prev.pressures.copy(), prev.force.copy()
+    Cm = np.concatenate([[model.top_mass], model.top_com, model.payload_com, model.gravity,
+                         [float(Dm.pendulum), float(Dm.inertia), Dm.max_substep]]).astype(np.float64)
+    out_q = np.empty((Kf, 6))
+    out_R = np.empty((Kf, 3, 3))
+    out_ok = np.zeros(Kf, dtype=np.bool_)
+    out_res = np.empty(Kf)
+    out_it = np.zeros(Kf, dtype=np.int64)
+    j = 0
+    while j < Kf:
+        j = fast["run_frames"](j, Kf, PR, MP, F, DT, X, x6, qdot, pend, prate, bax, bbe, ref_e, ref_b, wmax, R, sc,
+                               prev_pr, prev_f, c["beta"], c["tau"], c["P"], c["Pm"], c["S"], Cm, out_q, out_R, out_ok,
+                               out_res, out_it)
+        if j < Kf:  # the payload starts swinging: from where the link hung (as _dyn_solve_fast sets it)
+            pend[:] = _hanging(model, x6.copy())
+            sc[2] = 1.0
+    for j in np.flatnonzero(~out_ok):
+        log.warning("joint dynamic step did not converge (residual %.3g N) for pressures %s kPa, payload %.3f kg",
+                    out_res[j], np.round(PR[j] / 1e3, 2).tolist(), float(MP[j]))
+    ok_idx = np.flatnonzero(out_ok)
+    if len(ok_idx):
+        jl = int(ok_idx[-1])
+        inputs = _normalise_inputs(JointInputs(PR[jl], float(MP[jl]), F[jl], X))
+        if sc[2] == 0.0:
+            pend = _hanging(model, x6.copy())
+        nh = JointHistory(qdot.copy(), pend.copy(), prate.copy(), bax, bbe, ref_e, ref_b, wmax)
+        final = JointState(x6[:3].copy(), R.copy(), x6[3:6].copy(), float(sc[0]), bool(sc[1] != 0.0), inputs, nh)
+    else:
+        final = state
+    return FrameRun(out_ok, out_q, out_R, final)
+
+
+def _step_frames_loop(model: JointModel, state: JointState, PR: np.ndarray, MP: np.ndarray, F: np.ndarray,
+                      X: np.ndarray, DT: np.ndarray) -> FrameRun:
+    """:func:`step_frames` frame by frame with :func:`step` (the reference)."""
+    Kf = len(PR)
+    ok = np.zeros(Kf, dtype=bool)
+    q = np.empty((Kf, 6))
+    R = np.empty((Kf, 3, 3))
+    st = state
+    for j in range(Kf):
+        res = step(model, st, JointInputs(PR[j], float(MP[j]), F[j], X), dt=float(DT[j]))
+        ok[j] = res.converged
+        st = res.state
+        q[j], R[j] = st.q, st.R
+    return FrameRun(ok, q, R, st)
+
+
 _DCACHE: "weakref.WeakKeyDictionary[JointModel, dict]" = None  # type: ignore[assignment]
 
 
@@ -2139,6 +2372,22 @@ def bellows_twists(model: JointModel, state: JointState) -> np.ndarray:
     q = state.q[None]
     phi, pos, R, Jl, Jinv, WW, be, ga, Ra, d, v = _kinematics(model, q)
     return np.concatenate([np.repeat(phi, 3, axis=0), v[0]], axis=1)
+
+
+def bellows_twists_batch(model: JointModel, q: np.ndarray) -> np.ndarray:
+    """:func:`bellows_twists` of K states at once: q (K, 6) float64 (rotvec rad, p m) -> (K, 3, 6)."""
+    q = np.ascontiguousarray(q, dtype=np.float64).reshape(-1, 6)
+    phi, pos, R, Jl, Jinv, WW, be, ga, Ra, d, v = _kinematics(model, q)
+    return np.concatenate([np.repeat(phi[:, None, :], 3, axis=1), v], axis=2)
+
+
+def joint_marker_positions_batch(model: JointModel, q: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """:func:`joint_marker_positions` of K states: q (K, 6), R (K, 3, 3) -> (K, 6, 3) m, robot frame."""
+    q = np.asarray(q, dtype=np.float64).reshape(-1, 6)
+    out = np.empty((len(q), 6, 3))
+    out[:, :3] = model.bottom_markers
+    out[:, 3:] = model.top_markers @ np.asarray(R, dtype=np.float64).transpose(0, 2, 1) + q[:, None, 3:6]
+    return out
 
 
 def bellows_lengths(model: JointModel, state: JointState) -> np.ndarray:

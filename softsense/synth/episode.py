@@ -108,18 +108,24 @@ class _Optics:
     def record(self) -> None:
         sim = self.sim
         if self.mode == "table":
-            self._rows.append(self._table_row(sim))
+            tw, top = self._table_row(sim)
+            self._rows.append((tw[None], top[None]))
         else:
             self._rows.append(self._direct(sim.meshes(), sim.poses()))
+
+    def record_rows(self, twists: np.ndarray, tops: np.ndarray) -> None:
+        """Table mode: K solved frames at once, their table rows (twists (K, 3, 6), top poses (K, 4, 4))."""
+        self._rows.append((np.asarray(twists, dtype=np.float64), np.asarray(tops, dtype=np.float64)))
 
     def finish(self) -> np.ndarray:
         """(K, C) float64 lux, one row per recorded frame."""
         if self.mode != "table":
             return np.asarray(self._rows, dtype=np.float64)
-        tw = np.stack([r[0] for r in self._rows])
+        tw = np.concatenate([r[0] for r in self._rows])
         coords = np.stack([tw[:, :, 5], tw[:, :, 0], tw[:, :, 1]], axis=2)
         twists = tw if self.tables.layout is not None else None  # as OpticsTables.lookup
-        return self.tables.lookup_pose_batch(coords, np.stack([r[1] for r in self._rows]), twists, self.sim.model)
+        return self.tables.lookup_pose_batch(coords, np.concatenate([r[1] for r in self._rows]), twists,
+                                             self.sim.model)
 
 
 def _optics_fn(layout: Any, sim: Any) -> Callable[[list, dict], np.ndarray]:
@@ -253,14 +259,33 @@ def simulate_episode(robot: "str | Robot" = "joint", *, duration_s: float = 10.0
     truth_s = np.empty((len(solve_idx), n_markers, 3))
     conv_s = np.zeros(len(solve_idx), dtype=bool)
     irr_s = np.empty((len(solve_idx), len(rb.channels))) if optics else np.empty((len(solve_idx), 0))
-    for j, i in enumerate(solve_idx):
-        dt = (i - solve_idx[j - 1]) / rate if j else 0.0  # robot time since the previous solve
-        conv_s[j] = sim.step(act.pressures[i], float(act.payload_kg[i]), act.force[i], act.force_point, dt)
-        truth_s[j] = sim.markers()
-        if optics is not None:
-            optics.record()
-        if progress is not None and (j % 50 == 0 or j == len(solve_idx) - 1):
-            progress(j + 1, len(solve_idx))
+    # sims with step_frames (the joint) solve runs of frames in one call; the direct optics need
+    # every frame's meshes, so they go frame by frame
+    batch = getattr(sim, "step_frames", None) if optics is None or optics.mode == "table" else None
+    n_s = len(solve_idx)
+    j = 0
+    while j < n_s:
+        if batch is None or j == 0:
+            i = solve_idx[j]
+            dt = (i - solve_idx[j - 1]) / rate if j else 0.0  # robot time since the previous solve
+            conv_s[j] = sim.step(act.pressures[i], float(act.payload_kg[i]), act.force[i], act.force_point, dt)
+            truth_s[j] = sim.markers()
+            if optics is not None:
+                optics.record()
+            j1 = j + 1
+        else:  # frames j .. j1-1, up to the next progress report
+            j1 = min(n_s, (j // 50 + 1) * 50 + 1) if progress is not None else n_s
+            ii = solve_idx[j:j1]
+            dts = (ii - solve_idx[j - 1:j1 - 1]) / rate
+            conv_s[j:j1], truth_s[j:j1], rows = batch(act.pressures[ii], act.payload_kg[ii], act.force[ii],
+                                                      act.force_point, dts)
+            if optics is not None:
+                optics.record_rows(*rows)
+        if progress is not None:
+            for jj in range(j, j1):
+                if jj % 50 == 0 or jj == n_s - 1:
+                    progress(jj + 1, n_s)
+        j = j1
     if optics is not None:
         irr_s = optics.finish()
     truth, irr, converged = _to_frames(solve_idx, T, truth_s, irr_s, conv_s)
