@@ -55,7 +55,9 @@ import math
 import numba
 import numpy as np
 
-__all__ = ["gather", "plan"]
+from softsense.optics._ray_kernels import occluded_bvh, refit, triangles
+
+__all__ = ["gather", "plan", "direct_batch"]
 
 _jit = numba.njit(cache=True, error_model="numpy")
 
@@ -523,3 +525,44 @@ def gather(vis, i_d, i_l, i_g, P, lp, gp, e_dir, ia, e_a, k_a, sp_a, n_a, s_cham
             diffuse[c, k] = dacc
             specular[c, k] = sacc
     return direct, diffuse, specular
+
+
+@_jit
+def direct_batch(V, faces, Tb, led_body, led_pos, led_dir, led_i0, led_m, led_w, rx_body, rx_pts, rx_nrm, rx_valid, G,
+                 s_face, s_bary, s_frac, s_cham, s_patch, rep_face, p_cham, eps, s_rho, s_f0, s_gloss, rx_w, perm, left,
+                 start, count, pad, out):  # pragma: no cover - compiled
+    """The direct term of N frames: per frame ``plan``, the occlusion query on a BVH refit to
+    that frame (``_ray_kernels.occluded_bvh``: the answers of the brute-force engine), ``gather``.
+
+    V (N, NV, 3) m; Tb (N, B, 4, 4) body poses; the FastOptics arrays as for ``plan`` and
+    ``gather``; perm, left, start, count : the BVH topology over ``faces``; pad (m) its box
+    margin. Writes out (N, n_valid) lux, the valid channels in (chamber, LDR) order.
+    (The kernels of ``_ray_kernels`` are compiled into this one: numba's disk cache does not see
+    edits of that file, so clear ``__pycache__`` after changing them.)
+    """
+    N = V.shape[0]
+    F = faces.shape[0]
+    C, K = rx_valid.shape
+    P = rep_face.shape[0]
+    tri = np.empty((F, 9))
+    box = np.empty((F, 6))
+    nbox = np.empty((left.shape[0], 6))
+    for n in range(N):
+        Vn = V[n]
+        (lp, gp, e_dir, ia, e_a, k_a, sp_a, n_a, org, u, tmax, i_d, i_l, i_g) = plan(
+            Vn, faces, Tb[n], led_body, led_pos, led_dir, led_i0, led_m, led_w, rx_body, rx_pts, rx_nrm, rx_valid, G,
+            s_face, s_bary, s_frac, s_cham, s_patch, rep_face, p_cham, eps)
+        if F > 0 and org.shape[0] > 0:
+            triangles(Vn, faces, tri, box)
+            refit(tri, box, perm, left, start, count, nbox)
+            vis = ~occluded_bvh(org, u, tmax, tri, box, perm, left, start, count, nbox, pad)
+        else:
+            vis = np.ones(org.shape[0], dtype=np.bool_)
+        direct, diffuse, specular = gather(vis, i_d, i_l, i_g, P, lp, gp, e_dir, ia, e_a, k_a, sp_a, n_a, s_cham,
+                                           s_patch, s_rho, s_f0, s_gloss, rx_w, K, G)
+        j = 0
+        for c in range(C):
+            for k in range(K):
+                if rx_valid[c, k]:
+                    out[n, j] = direct[c, k]
+                    j += 1

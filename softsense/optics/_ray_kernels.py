@@ -8,7 +8,7 @@ a new process. Brute-force Möller-Trumbore in float64 with the arithmetic of
 import numba
 import numpy as np
 
-__all__ = ["occluded", "closest"]
+__all__ = ["occluded", "closest", "occluded_bvh", "refit", "triangles"]
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
@@ -74,3 +74,113 @@ def closest(o, d, tri):
                 t_out[r] = t
                 f_out[r] = f
     return t_out, f_out
+
+
+@numba.njit(cache=True, nogil=True)
+def refit(tri, box, perm, left, start, count, nbox):
+    """Node boxes of a BVH over the faces, into nbox (n_nodes, 6) = (min xyz, max xyz): leaves the
+    union of their faces' ``box``, inner nodes the union of their two children (stored after
+    their parent: filled in reverse order). perm (F,) face order; left (n_nodes,) first child (the
+    second child is ``start``), -1 for a leaf; start, count (n_nodes,) a leaf's range of perm
+    (see ``softsense.optics.rays_numba.bvh_topology``)."""
+    for nd in range(left.shape[0] - 1, -1, -1):
+        if left[nd] < 0:
+            for i in range(6):
+                nbox[nd, i] = np.inf if i < 3 else -np.inf
+            for k in range(start[nd], start[nd] + count[nd]):
+                f = perm[k]
+                for i in range(3):
+                    nbox[nd, i] = min(nbox[nd, i], box[f, i])
+                    nbox[nd, 3 + i] = max(nbox[nd, 3 + i], box[f, 3 + i])
+        else:
+            a = left[nd]
+            b = start[nd]  # inner node: start holds the second child
+            for i in range(3):
+                nbox[nd, i] = min(nbox[a, i], nbox[b, i])
+                nbox[nd, 3 + i] = max(nbox[a, 3 + i], nbox[b, 3 + i])
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _slab(ox, oy, oz, dx, dy, dz, t1, nbox, nd, pad):
+    # ray o + t d, 0 <= t <= t1, against the node box grown by pad (m) on every side
+    lo = 0.0
+    hi = t1
+    for i in range(3):
+        o = ox if i == 0 else (oy if i == 1 else oz)
+        d = dx if i == 0 else (dy if i == 1 else dz)
+        bl = nbox[nd, i] - pad
+        bh = nbox[nd, 3 + i] + pad
+        if d == 0.0:
+            if o < bl or o > bh:
+                return False
+        else:
+            ta = (bl - o) / d
+            tb = (bh - o) / d
+            if ta > tb:
+                ta, tb = tb, ta
+            lo = max(lo, ta)
+            hi = min(hi, tb)
+            if lo > hi:
+                return False
+    return True
+
+
+@numba.njit(cache=True, nogil=True)
+def occluded_bvh(o, d, tm, tri, box, perm, left, start, count, nbox, pad):
+    """:func:`occluded` with the faces in a BVH (node boxes ``nbox`` from :func:`refit`): the same
+    per-face tests, skipping nodes whose box misses the segment's box (which rejects all their
+    faces in :func:`occluded` too) or, grown by ``pad`` (m), the segment itself. The same
+    answers as :func:`occluded` while ``pad`` exceeds the rounding of a hit point (1e-9 m for
+    metre-scale scenes; tested)."""
+    out = np.zeros(len(o), dtype=np.bool_)
+    stack = np.empty(128, dtype=np.int64)
+    for r in range(len(o)):
+        ox, oy, oz = o[r, 0], o[r, 1], o[r, 2]
+        dx, dy, dz = d[r, 0], d[r, 1], d[r, 2]
+        t1 = tm[r]
+        ex, ey, ez = ox + t1 * dx, oy + t1 * dy, oz + t1 * dz
+        lx, hx = min(ox, ex), max(ox, ex)
+        ly, hy = min(oy, ey), max(oy, ey)
+        lz, hz = min(oz, ez), max(oz, ez)
+        sp = 0
+        stack[0] = 0
+        hit = False
+        while sp >= 0 and not hit:
+            nd = stack[sp]
+            sp -= 1
+            if (nbox[nd, 0] > hx or nbox[nd, 3] < lx or nbox[nd, 1] > hy or nbox[nd, 4] < ly
+                    or nbox[nd, 2] > hz or nbox[nd, 5] < lz):
+                continue
+            if not _slab(ox, oy, oz, dx, dy, dz, t1, nbox, nd, pad):
+                continue
+            if left[nd] < 0:
+                for k in range(start[nd], start[nd] + count[nd]):
+                    f = perm[k]
+                    if (box[f, 0] > hx or box[f, 3] < lx or box[f, 1] > hy or box[f, 4] < ly
+                            or box[f, 2] > hz or box[f, 5] < lz):
+                        continue
+                    if _hit_t(ox, oy, oz, dx, dy, dz, tri, f) < t1:
+                        hit = True
+                        break
+            else:
+                sp += 1
+                stack[sp] = left[nd]
+                sp += 1
+                stack[sp] = start[nd]
+        out[r] = hit
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def triangles(V, faces, tri, box):
+    """Per face: tri (F, 9) = (v0, v1 - v0, v2 - v0) and box (F, 6) = (min xyz, max xyz), as
+    :meth:`NumbaEngine.build` computes them."""
+    for f in range(faces.shape[0]):
+        a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
+        for i in range(3):
+            p0, p1, p2 = V[a, i], V[b, i], V[c, i]
+            tri[f, i] = p0
+            tri[f, 3 + i] = p1 - p0
+            tri[f, 6 + i] = p2 - p0
+            box[f, i] = min(min(p0, p1), p2)
+            box[f, 3 + i] = max(max(p0, p1), p2)

@@ -34,7 +34,7 @@ from softsense.optics.rays import RayEngine, make_engine
 from softsense.optics.transport import (ChamberMesh, Irradiance, face_geometry, group_faces, split_lens,
                                         subdivision_points)
 
-__all__ = ["FastOptics", "build_fast_optics", "fast_frame_irradiance"]
+__all__ = ["FastOptics", "build_fast_optics", "fast_frame_irradiance", "fast_direct_batch"]
 
 log = logging.getLogger(__name__)
 
@@ -263,6 +263,61 @@ def fast_frame_irradiance(fo: FastOptics, meshes: Sequence[ChamberMesh], body_po
     if kn is not None:
         return _frame_numba(kn, fo, V, Tb, engine, timings, t0)
     return _frame_numpy(fo, V, Tb, engine, timings, t0)
+
+
+_BVH_PAD = 1e-9  # m: the BVH's box margin, far above the rounding of a hit point in a metre-scale scene
+_BVH: "weakref.WeakKeyDictionary[FastOptics, object]" = None  # type: ignore[assignment]
+
+
+def fast_direct_batch(fo: FastOptics, vertices: np.ndarray, body_poses: np.ndarray, *,
+                      backend: str = "auto") -> np.ndarray:
+    """The direct term (with visibility) of N frames: ``fast_frame_irradiance(...).direct`` of each.
+
+    vertices : (N, V, 3) float64 m robot frame, all chambers' vertices concatenated (the
+    topology given to build_fast_optics); body_poses : (N, B, 4, 4) float64 robot-frame poses in
+    ``fo.bodies`` order. Returns (N, C_channels) float64 lux.
+    backend ``"numba"`` runs all frames in one compiled call with the occlusion query on a
+    bounding-volume hierarchy refit per frame (the brute-force engine's answers, bit for bit:
+    the same per-triangle tests, nodes skipped only where the segment misses their box grown by
+    1e-9 m); ``"numpy"`` is ``fast_frame_irradiance`` frame by frame with the numpy engine (the
+    reference); ``"auto"`` as in fast_frame_irradiance.
+    """
+    V = np.ascontiguousarray(vertices, dtype=np.float64)
+    Tb = np.ascontiguousarray(body_poses, dtype=np.float64)
+    if V.ndim != 3 or V.shape[1:] != (sum(fo.n_vertices), 3) or Tb.shape != (len(V), len(fo.bodies), 4, 4):
+        raise ConfigError(f"direct batch needs vertices (N, {sum(fo.n_vertices)}, 3) and poses (N, {len(fo.bodies)}, 4, 4), "
+                          f"got {V.shape}, {Tb.shape}")
+    if backend not in BACKENDS:
+        raise ConfigError(f"unknown backend {backend!r}; known: {list(BACKENDS)}")
+    kn = None
+    if backend == "numba" or (backend == "auto" and not numba_disabled()):
+        kn = _numba_kernels()
+        if kn is None and backend == "numba":
+            raise ConfigError("backend='numba' needs numba (pip install numba)")
+    n_out = int(fo.rx_valid.sum())
+    if kn is None:
+        out = np.empty((len(V), n_out))
+        for n in range(len(V)):
+            out[n] = _frame_numpy(fo, V[n], Tb[n], "numpy", None, time.perf_counter()).direct
+        return out
+    global _BVH
+    import weakref
+
+    if _BVH is None:
+        _BVH = weakref.WeakKeyDictionary()
+    out = np.empty((len(V), n_out))
+    if len(V) == 0:
+        return out
+    topo = _BVH.get(fo)
+    if topo is None:
+        from softsense.optics.rays_numba import bvh_topology
+
+        topo = _BVH[fo] = bvh_topology(V[0], fo.faces)
+    kn.direct_batch(V, fo.faces, Tb, fo.led_body, fo.led_pos, fo.led_dir, fo.led_i0, fo.led_m, fo.led_w, fo.rx_body,
+                    fo.rx_pts, fo.rx_nrm, fo.rx_valid, fo.n_gather, fo.s_face, fo.s_bary, fo.s_frac, fo.s_cham,
+                    fo.s_patch, fo.rep_face, fo.p_cham, _EPS, fo.s_rho, fo.s_f0, fo.s_gloss, fo.rx_w, topo.perm,
+                    topo.left, topo.start, topo.count, _BVH_PAD, out)
+    return out
 
 
 def _frame_numba(kn, fo: FastOptics, V: np.ndarray, Tb: np.ndarray, engine: str | RayEngine, timings: dict | None,

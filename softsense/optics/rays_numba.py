@@ -13,10 +13,12 @@ from __future__ import annotations
 
 import numpy as np
 
+from typing import NamedTuple
+
 from softsense.errors import ConfigError
 from softsense.optics.raytypes import RayHits, _check_mesh
 
-__all__ = ["NumbaEngine"]
+__all__ = ["NumbaEngine", "BVHTopology", "bvh_topology"]
 
 
 def _kernels():
@@ -60,3 +62,48 @@ class NumbaEngine:
             return RayHits(np.full(len(o), np.inf), np.full(len(o), -1, dtype=np.int64))
         t, f = _kernels()["closest"](o, d, self._tri)
         return RayHits(t, f)
+
+
+class BVHTopology(NamedTuple):
+    """A bounding-volume hierarchy over a mesh's faces whose grouping is fixed (its boxes are
+    refit per frame from the deformed vertices: ``_ray_kernels.refit``).
+
+    perm : (F,) int64 face order; left : (N,) int64 first child of an inner node, -1 for a
+    leaf; start : (N,) int64 second child of an inner node, a leaf's first index into perm;
+    count : (N,) int64 faces of a leaf (0 for inner nodes). Node 0 is the root; children come
+    after their parent.
+    """
+
+    perm: np.ndarray
+    left: np.ndarray
+    start: np.ndarray
+    count: np.ndarray
+
+
+def bvh_topology(vertices: np.ndarray, faces: np.ndarray, leaf_size: int = 6) -> BVHTopology:
+    """Median split of the face centroids along the widest axis until leaves of <= leaf_size
+    faces. vertices (V, 3) float64 m, faces (F, 3) int (the grouping only sets the speed of the
+    queries, never their answers: any frame of the mesh will do)."""
+    v, f = _check_mesh(vertices, faces)
+    cen = v[f].mean(axis=1)
+    perm = np.arange(len(f), dtype=np.int64)
+    left, start, count = [], [], []
+
+    def node(a: int, b: int) -> int:
+        i = len(left)
+        left.append(-1)
+        start.append(a)
+        count.append(b - a)
+        if b - a > leaf_size:
+            c = cen[perm[a:b]]
+            ax = int(np.argmax(c.max(axis=0) - c.min(axis=0)))
+            perm[a:b] = perm[a:b][np.argsort(c[:, ax], kind="stable")]
+            mid = (a + b) // 2
+            l_ = node(a, mid)
+            r_ = node(mid, b)
+            left[i], start[i], count[i] = l_, r_, 0
+        return i
+
+    if len(f):
+        node(0, len(f))
+    return BVHTopology(perm, np.asarray(left, np.int64), np.asarray(start, np.int64), np.asarray(count, np.int64))

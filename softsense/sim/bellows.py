@@ -56,6 +56,7 @@ __all__ = [
     "ChamberMesh",
     "bellows_profile",
     "bellows_mesh",
+    "bellows_vertices",
     "mesh_volume",
     "bellows_end_frames",
     "hat",
@@ -493,6 +494,21 @@ def bellows_mesh(twist: np.ndarray, base: np.ndarray, *, inner_radius: float, ou
 
 def _meshes(twists: np.ndarray, bases: np.ndarray, inner_radius: float, outer_radius: float,
             convolutions: int, rings_per_convolution: int, n_around: int) -> list[ChamberMesh]:
+    V = bellows_vertices(twists, bases, inner_radius=inner_radius, outer_radius=outer_radius,
+                         convolutions=convolutions, rings_per_convolution=rings_per_convolution, n_around=n_around)
+    F, part = _topology(convolutions * rings_per_convolution + 1, n_around)
+    return [ChamberMesh(V[i], F, part) for i in range(len(twists))]
+
+
+def bellows_vertices(twists: np.ndarray, bases: np.ndarray, *, inner_radius: float, outer_radius: float,
+                     convolutions: int, rings_per_convolution: int = 8, n_around: int = 24) -> np.ndarray:
+    """Vertices of N deformed bellows cavities at once (those of :func:`bellows_mesh`, bit for bit).
+
+    twists : (N, 6) float64 (omega rad, v m); bases : (N, 4, 4) float64 bottom attachment
+    frames, robot frame, m. Returns (N, n_rings n_around + 2, 3) float64 m, robot frame.
+    """
+    twists = np.asarray(twists, dtype=np.float64).reshape(-1, 6)
+    bases = np.asarray(bases, dtype=np.float64).reshape(-1, 4, 4)
     if n_around < 3 or rings_per_convolution < 2 or convolutions < 1:
         raise ConfigError("bellows mesh needs n_around >= 3, rings_per_convolution >= 2, convolutions >= 1")
     n_rings = convolutions * rings_per_convolution + 1
@@ -507,8 +523,7 @@ def _meshes(twists: np.ndarray, bases: np.ndarray, inner_radius: float, outer_ra
     else:
         R, t = _ring_frames(twists, n_rings)
         V = _assemble(R, t, bases, r, n_around)
-    F, part = _topology(n_rings, n_around)
-    return [ChamberMesh(V[i], F, part) for i in range(len(twists))]
+    return V
 
 
 def _k_vertices(twists, bases, u, r, ca, sa, out):

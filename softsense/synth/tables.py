@@ -213,6 +213,28 @@ class BellowsScene:
         top = self.base @ se3_exp(xi[:3], xi[3:]) @ self._detach
         return [mesh], {"top": top}
 
+    def direct_batch(self, twists: np.ndarray) -> np.ndarray:
+        """The direct term (``irradiance(twist).direct``) of N twists (N, 6): (N, K) float64 lux,
+        all in one compiled call (``fast_direct_batch``; the same values, bit for bit)."""
+        from softsense.optics.fast import fast_direct_batch
+        from softsense.sim.bellows import bellows_vertices, se3_exp
+
+        m = self.model
+        xi = np.asarray(twists, dtype=np.float64).reshape(-1, 6)
+        V = bellows_vertices(xi, np.broadcast_to(self.base, (len(xi), 4, 4)), inner_radius=m.cavity_inner_radius,
+                             outer_radius=m.cavity_outer_radius, convolutions=m.convolutions,
+                             rings_per_convolution=m.mesh_rings_per_convolution, n_around=m.mesh_n_around)
+        tops = self.base @ se3_exp(xi[:, :3], xi[:, 3:]) @ self._detach  # (N, 4, 4), as frame() (tested)
+        Tb = np.empty((len(xi), len(self.fast.bodies), 4, 4))
+        for k, b in enumerate(self.fast.bodies):
+            if b == "top":
+                Tb[:, k] = tops
+            elif self.fast.layout.bodies.get(b) == "fixed":
+                Tb[:, k] = np.eye(4)
+            else:
+                raise ConfigError(f"no pose given for moving body {b!r}")
+        return fast_direct_batch(self.fast, V, Tb)
+
     def irradiance(self, twist: np.ndarray):
         """Irradiance (fields (K,) float64 lux) at this bellows' LDRs for a twist (6,)."""
         from softsense.optics.fast import fast_frame_irradiance
@@ -495,8 +517,11 @@ class OpticsTables:
         p["stats"]["lookups"] += len(c)
         if twists is not None:
             tw = np.asarray(twists, dtype=np.float64)
-            for f, b in zip(*np.nonzero(p["mixed"][np.arange(3)[None, :], cell])):
-                e[f, b] = self._exact_direct(int(b), tw[f, b])[:K] + ind[f, b]
+            ff, bb = np.nonzero(p["mixed"][np.arange(3)[None, :], cell])
+            for b in range(3):
+                f = ff[bb == b]
+                if len(f):
+                    e[f, b] = self._exact_direct_batch(b, tw[f, b])[:, :K] + ind[f, b]
         return e[:, self.sensors["rx_valid"][:, :K]]
 
     # ---------------------------------------------------------------- build / cache
@@ -677,6 +702,24 @@ class OpticsTables:
         tw = bellows_twists(mech_model, state)
         c = np.stack([tw[:, 5], tw[:, 0], tw[:, 1]], axis=1)
         return self.lookup_pose(c, _top_pose(state), tw if self.layout is not None else None, mech_model)
+
+    def _exact_direct_batch(self, b: int, twists: np.ndarray) -> np.ndarray:
+        """(N, K) lux: :meth:`_exact_direct` of N twists (N, 6) of bellows b (one compiled call)."""
+        if numba_disabled():
+            return np.stack([self._exact_direct(b, t) for t in twists])
+        self._scene(b)
+        self._logs["stats"]["exact_direct"] += len(twists)
+        return self._logs["scenes"][b].direct_batch(twists)
+
+    def _scene(self, b: int) -> None:
+        p = self._logs
+        if b not in p["scenes"]:
+            if p.get("model") is None or self.layout is None:
+                raise ConfigError("exact direct fallback needs the mechanical model and the layout")
+            # ~80 direct rays against one bellows (~2k triangles): the numba engine (no Open3D
+            # import in the simulate workers) instead of an Embree scene
+            eng = None if numba_disabled() else "numba"
+            p["scenes"][b] = BellowsScene(p["model"], self.layout, b, bounce=False, engine=eng)
 
     def _exact_direct(self, b: int, twist: np.ndarray) -> np.ndarray:
         """(K,) lux: bellows b's direct term ray-cast on its one-bellows scene."""
