@@ -57,7 +57,7 @@ import numpy as np
 
 from softsense.optics._ray_kernels import occluded_bvh, refit, triangles
 
-__all__ = ["gather", "plan", "direct_batch"]
+__all__ = ["gather", "plan", "direct_batch", "unoccluded_sums"]
 
 _jit = numba.njit(cache=True, error_model="numpy")
 
@@ -566,3 +566,40 @@ def direct_batch(V, faces, Tb, led_body, led_pos, led_dir, led_i0, led_m, led_w,
                 if rx_valid[c, k]:
                     out[n, j] = direct[c, k]
                     j += 1
+
+
+@_jit
+def unoccluded_sums(lp, ld, qp, qn, mask, i0, m, w):  # pragma: no cover - compiled
+    """The unoccluded direct term before the face-point rule, as the vectorised numpy of
+    ``softsense.synth.tables.OpticsTables._unoccluded_fast_batch`` computes it (the same
+    expressions in the same order).
+
+    lp, ld (T, C, L, 3) LED points (m) and unit axes, robot frame; qp, qn (C, KQ, 3) LDR face
+    points (m) and their LDRs' normals; mask (C, KQ) float64 1/0 (padding); i0 (C, L) cd;
+    m, w (C, L, NL) lobe exponents and weights. Returns (T, C, KQ) lux summed over the LEDs.
+    """
+    T, C, L = lp.shape[0], lp.shape[1], lp.shape[2]
+    KQ = qp.shape[1]
+    NL = m.shape[2]
+    out = np.empty((T, C, KQ))
+    for t in range(T):
+        for c in range(C):
+            for q in range(KQ):
+                acc = 0.0
+                for l in range(L):
+                    d0 = qp[c, q, 0] - lp[t, c, l, 0]
+                    d1 = qp[c, q, 1] - lp[t, c, l, 1]
+                    d2 = qp[c, q, 2] - lp[t, c, l, 2]
+                    rd2 = d0 * d0 + d1 * d1 + d2 * d2
+                    rd = math.sqrt(rd2)
+                    ct = (d0 * ld[t, c, l, 0] + d1 * ld[t, c, l, 1] + d2 * ld[t, c, l, 2]) / rd
+                    ct = min(max(ct, 0.0), 1.0)
+                    e = w[c, l, 0] * ct ** m[c, l, 0]
+                    for j in range(1, NL):
+                        e = e + w[c, l, j] * ct ** m[c, l, j]
+                    cr = -(d0 * qn[c, q, 0] + d1 * qn[c, q, 1] + d2 * qn[c, q, 2]) / rd
+                    e = e * (i0[c, l] * max(cr, 0.0) / rd2)
+                    e = e * mask[c, q]
+                    acc = e if l == 0 else acc + e
+                out[t, c, q] = acc
+    return out

@@ -2147,7 +2147,12 @@ def step_frames(model: JointModel, state: JointState, pressures: np.ndarray, pay
     fast = _fast_kernels() if model.dynamics.enabled else None
     if fast is None or Kf == 0 or not np.all(DT > 0) or not np.all(np.isfinite(DT)):
         return _step_frames_loop(model, state, PR, MP, F, X, DT)
-    for j in range(Kf):  # the checks of _dyn_step, all before the first step
+    # the checks of _check_inputs for all frames before the first step (its message for the first bad one)
+    with np.errstate(all="ignore"):
+        tot = PR.sum(axis=1) + F.sum(axis=1) + X.sum() + MP
+        bad = ~np.isfinite(tot) | (PR.max(axis=1) > model.burst_pressure) | (PR.min(axis=1) < -101325.0) \
+            | ~((MP >= 0) & (MP <= model.payload_max + 1e-12))
+    for j in np.flatnonzero(bad)[:1]:
         _check_inputs(model, JointInputs(PR[j], float(MP[j]), F[j], X))
     hist = state.hist if state.hist is not None else _initial_history(model, state)
     c = _dyn_cache(model)

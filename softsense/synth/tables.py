@@ -66,7 +66,7 @@ from typing import Any, Mapping, NamedTuple
 import numpy as np
 
 from softsense import __version__
-from softsense._numba import numba_disabled
+from softsense._numba import kernel_module, numba_disabled
 from softsense.errors import ConfigError
 from softsense.optics.layout import ChamberSensors, SensorLayout
 from softsense.optics.table import IrradianceTable
@@ -474,6 +474,16 @@ class OpticsTables:
         C, K, Q = s["rx_pts"].shape[:3]
         m, w = s["led_m"], s["led_w"]
         out = np.empty((len(top_poses), C, K))
+        kn = None if numba_disabled() else kernel_module("softsense.optics._fast_kernels")
+        if kn is not None:  # the same arithmetic compiled (bit for bit: tested), the Q rule as below
+            R, t = top_poses[:, :3, :3], top_poses[:, :3, 3]
+            lp = np.ascontiguousarray(np.einsum("tij,clj->tcli", R, s["led_pos"]) + t[:, None, None, :])
+            ld = np.ascontiguousarray(np.einsum("tij,clj->tcli", R, s["led_dir"]))
+            if "kq" not in p:
+                p["kq"] = tuple(np.ascontiguousarray(a, dtype=np.float64) for a in
+                                (p["qp"][:, 0], p["qn"][:, 0], p["mask"][:, 0], s["led_i0"], m, w))
+            e = kn.unoccluded_sums(lp, ld, *p["kq"])
+            return e.reshape(len(top_poses), C, K, Q) @ s["rx_w"]
         for a in range(0, len(top_poses), chunk):
             Tp = top_poses[a:a + chunk]
             R, t = Tp[:, :3, :3], Tp[:, :3, 3]
