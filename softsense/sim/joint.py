@@ -926,26 +926,37 @@ _k_coeffs_py = _k_coeffs
 
 def _k_grad(q, P, g):
     """Gradient dE/dq into g (6,), scalar code (compiled by numba when available)."""
+    _k_grad_w(q, P, g, np.empty(_WK))
+
+
+_WK = 96  # floats of the work buffer of _k_grad_w / _k_grad_hess_w
+
+
+def _k_grad_w(q, P, g, wk):
+    """:func:`_k_grad` with its temporaries in ``wk`` ((_WK,) float64; no allocation)."""
     f0, f1, f2 = q[0], q[1], q[2]
     t2 = f0 * f0 + f1 * f1 + f2 * f2
     a, b, cc, be, ga = _k_coeffs(t2)
-    W = np.zeros((3, 3))
+    W = wk[0:9].reshape((3, 3))
+    W[0, 0] = 0.0
+    W[1, 1] = 0.0
+    W[2, 2] = 0.0
     W[0, 1] = -f2
     W[0, 2] = f1
     W[1, 0] = f2
     W[1, 2] = -f0
     W[2, 0] = -f1
     W[2, 1] = f0
-    WW = np.zeros((3, 3))
+    WW = wk[9:18].reshape((3, 3))
     for i in range(3):
         for j in range(3):
             s = 0.0
             for k in range(3):
                 s += W[i, k] * W[k, j]
             WW[i, j] = s
-    R = np.empty((3, 3))
-    Jl = np.empty((3, 3))
-    Ji = np.empty((3, 3))
+    R = wk[18:27].reshape((3, 3))
+    Jl = wk[27:36].reshape((3, 3))
+    Ji = wk[36:45].reshape((3, 3))
     for i in range(3):
         for j in range(3):
             e = 1.0 if i == j else 0.0
@@ -974,12 +985,12 @@ def _k_grad(q, P, g):
     s2x = 0.0
     s2y = 0.0
     s2z = 0.0
-    Ra = np.empty(3)
-    d = np.empty(3)
-    v = np.empty(3)
-    gv = np.empty(3)
-    u = np.empty(3)
-    w = np.empty(3)
+    Ra = wk[45:48]
+    d = wk[48:51]
+    v = wk[51:54]
+    gv = wk[54:57]
+    u = wk[57:60]
+    w = wk[60:63]
     for k in range(3):
         for i in range(3):
             Ra[i] = R[i, 0] * P[3 * k] + R[i, 1] * P[3 * k + 1] + R[i, 2] * P[3 * k + 2]
@@ -1067,17 +1078,24 @@ def _k_grad(q, P, g):
 
 
 def _k_grad_hess(q, P, g, H):
-    _k_grad(q, P, g)
+    _k_grad_hess_w(q, P, g, H, np.empty(_WK))
+
+
+def _k_grad_hess_w(q, P, g, H, wk):
+    """:func:`_k_grad_hess` with the temporaries in ``wk`` ((_WK,) float64, q of at most 9)."""
+    _k_grad_w(q, P, g, wk)
     n = len(q)
-    gp = np.empty(n)
-    gm = np.empty(n)
-    qq = q.copy()
+    gp = wk[63:63 + n]
+    gm = wk[72:72 + n]
+    qq = wk[81:81 + n]
+    for j in range(n):
+        qq[j] = q[j]
     for j in range(n):
         h = 1e-6 if j < 3 else 1e-7
         qq[j] = q[j] + h
-        _k_grad(qq, P, gp)
+        _k_grad_w(qq, P, gp, wk)
         qq[j] = q[j] - h
-        _k_grad(qq, P, gm)
+        _k_grad_w(qq, P, gm, wk)
         qq[j] = q[j]
         for i in range(n):
             H[j, i] = (gp[i] - gm[i]) / (2 * h)
@@ -1120,11 +1138,15 @@ def _k_newton(q0, active, P):
     n = np.zeros(3)
     reuse = P[166] != 0.0  # modified Newton: the Hessian of the first iteration (inertia-dominated steps)
     have_h = False
+    wk = np.empty(_WK)
+    dq = np.empty(nq)
+    Lh = np.zeros((nq, nq))
+    y = np.empty(nq)
     for it in range(1, max_it + 1):
         if reuse and have_h:
-            _k_grad(q, P, g)
+            _k_grad_w(q, P, g, wk)
         else:
-            _k_grad_hess(q, P, g, H)
+            _k_grad_hess_w(q, P, g, H, wk)
             have_h = True
         ok = True
         for i in range(nq):
@@ -1167,7 +1189,6 @@ def _k_newton(q0, active, P):
                     q[3 + i] *= Lc / dist
             return q, max(lam, 0.0), active, True, it, res
         backtracks = 0
-        dq = np.empty(nq)
         if active:
             K = np.zeros((nq + 1, nq + 1))
             for i in range(nq):
@@ -1187,8 +1208,8 @@ def _k_newton(q0, active, P):
                 dq[i] = sol[i]
         else:
             posdef = True
-            # Cholesky by hand (numba's cholesky raises on failure, which we cannot catch cheaply)
-            Lh = np.zeros((nq, nq))
+            # Cholesky by hand (numba's cholesky raises on failure, which we cannot catch cheaply);
+            # Lh is reused between iterations: only its lower triangle, written here, is read
             for i in range(nq):
                 for j in range(i + 1):
                     s = H[i, j]
@@ -1204,7 +1225,6 @@ def _k_newton(q0, active, P):
                 if not posdef:
                     break
             if posdef:
-                y = np.empty(nq)
                 for i in range(nq):
                     s = -g[i]
                     for k in range(i):
@@ -1246,9 +1266,16 @@ def _k_newton(q0, active, P):
 
 def _k_rotjac(q, R, Jl, Ji):
     """R = exp(phi), left Jacobian and inverse left Jacobian of phi = q[0:3] into (3, 3) arrays."""
+    _k_rotjac_w(q, R, Jl, Ji, np.empty((3, 3)))
+
+
+def _k_rotjac_w(q, R, Jl, Ji, W):
+    """:func:`_k_rotjac` with the skew matrix in W (3, 3) (no allocation)."""
     f0, f1, f2 = q[0], q[1], q[2]
     a, b, cc, be, ga = _k_coeffs(f0 * f0 + f1 * f1 + f2 * f2)
-    W = np.zeros((3, 3))
+    W[0, 0] = 0.0
+    W[1, 1] = 0.0
+    W[2, 2] = 0.0
     W[0, 1] = -f2
     W[0, 2] = f1
     W[1, 0] = f2
@@ -1288,13 +1315,18 @@ def _k_rubber(q, P, e, w):
 def _k_mass(q, Pm, M):
     """Generalised mass matrix into M (n, n), n = 6 or 9 (see _mass_matrix). Pm (18,): top mass,
     top COM (3), top inertia (9, row-major), payload COM (3), payload mass, pendulum flag."""
-    R = np.empty((3, 3))
-    Jl = np.empty((3, 3))
-    Ji = np.empty((3, 3))
-    _k_rotjac(q, R, Jl, Ji)
+    _k_mass_w(q, Pm, M, np.empty(_WK))
+
+
+def _k_mass_w(q, Pm, M, wk):
+    """:func:`_k_mass` with its temporaries in ``wk`` ((_WK,) float64; no allocation)."""
+    R = wk[0:9].reshape((3, 3))
+    Jl = wk[9:18].reshape((3, 3))
+    Ji = wk[18:27].reshape((3, 3))
+    _k_rotjac_w(q, R, Jl, Ji, wk[27:36].reshape((3, 3)))
     m = Pm[0]
-    c = np.empty(3)
-    Ic = np.empty((3, 3))
+    c = wk[36:39]
+    Ic = wk[39:48].reshape((3, 3))
     for i in range(3):
         c[i] = Pm[1 + i]
         for j in range(3):
@@ -1302,11 +1334,11 @@ def _k_mass(q, Pm, M):
     mp = Pm[16]
     pend = Pm[17] != 0.0
     if (not pend) and mp > 0:
-        cn = np.empty(3)
+        cn = wk[48:51]
         for i in range(3):
             cn[i] = (m * c[i] + mp * Pm[13 + i]) / (m + mp)
-        r0 = np.empty(3)
-        r1 = np.empty(3)
+        r0 = wk[51:54]
+        r1 = wk[54:57]
         for i in range(3):
             r0[i] = c[i] - cn[i]
             r1[i] = Pm[13 + i] - cn[i]
@@ -1319,10 +1351,13 @@ def _k_mass(q, Pm, M):
         m = m + mp
         for i in range(3):
             c[i] = cn[i]
-    rc = np.empty(3)
+    rc = wk[57:60]
     for i in range(3):
         rc[i] = R[i, 0] * c[0] + R[i, 1] * c[1] + R[i, 2] * c[2]
-    S = np.zeros((3, 3))
+    S = wk[60:69].reshape((3, 3))
+    S[0, 0] = 0.0
+    S[1, 1] = 0.0
+    S[2, 2] = 0.0
     S[0, 1] = -rc[2]
     S[0, 2] = rc[1]
     S[1, 0] = rc[2]
@@ -1330,8 +1365,8 @@ def _k_mass(q, Pm, M):
     S[2, 0] = -rc[1]
     S[2, 1] = rc[0]
     rr = rc[0] * rc[0] + rc[1] * rc[1] + rc[2] * rc[2]
-    T = np.empty((3, 3))  # R Ic R^T + m (|rc|^2 I - rc rc^T)
-    U = np.empty((3, 3))
+    T = wk[69:78].reshape((3, 3))  # R Ic R^T + m (|rc|^2 I - rc rc^T)
+    U = wk[78:87].reshape((3, 3))
     for i in range(3):
         for j in range(3):
             s = 0.0
@@ -1403,6 +1438,7 @@ def _k_dyn_solve(x, v, bax, bbe, ref_e, ref_b, wmax, beta, tau, P, Pm, pr0, pr1,
     R = np.empty((3, 3))
     Jl = np.empty((3, 3))
     Ji = np.empty((3, 3))
+    wk = np.empty(_WK)
     for k in range(1, n_sub + 1):
         t = k / n_sub
         for i in range(3):
@@ -1454,7 +1490,7 @@ def _k_dyn_solve(x, v, bax, bbe, ref_e, ref_b, wmax, beta, tau, P, Pm, pr0, pr1,
         if inertia:
             for i in range(n):
                 y[i] = x[i] + th * h * v[i]
-            _k_mass(y, Pm, M)
+            _k_mass_w(y, Pm, M, wk)
             c2 = 1.0 / (th * h) ** 2
             for i in range(9):
                 for j in range(9):
@@ -1467,9 +1503,9 @@ def _k_dyn_solve(x, v, bax, bbe, ref_e, ref_b, wmax, beta, tau, P, Pm, pr0, pr1,
             for kk in range(3):
                 yy[:] = y
                 yy[kk] = y[kk] + 1e-6
-                _k_mass(yy, Pm, Mp)
+                _k_mass_w(yy, Pm, Mp, wk)
                 yy[kk] = y[kk] - 1e-6
-                _k_mass(yy, Pm, Mm)
+                _k_mass_w(yy, Pm, Mm, wk)
                 quad = 0.0
                 for i in range(n):
                     s = 0.0
@@ -1687,8 +1723,9 @@ def _fast_kernels() -> dict[str, Any] | None:
     return _FAST
 
 
-_KERNELS = ("_k_coeffs", "_k_norm", "_k_grad", "_k_grad_hess", "_k_newton", "_k_rotjac", "_k_rubber", "_k_mass",
-            "_k_dyn_solve", "_k_rotmat", "_k_run_frames")
+_KERNELS = ("_k_coeffs", "_k_norm", "_k_grad_w", "_k_grad", "_k_grad_hess_w", "_k_grad_hess", "_k_newton",
+            "_k_rotjac_w", "_k_rotjac", "_k_rubber", "_k_mass_w", "_k_mass", "_k_dyn_solve", "_k_rotmat",
+            "_k_run_frames")
 
 
 def joint_state_from_q(model: JointModel, q: np.ndarray, inputs: JointInputs, cable_tension: float = 0.0,
