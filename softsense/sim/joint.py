@@ -929,11 +929,18 @@ def _k_grad(q, P, g):
     _k_grad_w(q, P, g, np.empty(_WK))
 
 
-_WK = 96  # floats of the work buffer of _k_grad_w / _k_grad_hess_w
+_WK = 128  # floats of the work buffer of _k_grad_w / _k_grad_hess_w / _k_mass_w
 
 
 def _k_grad_w(q, P, g, wk):
     """:func:`_k_grad` with its temporaries in ``wk`` ((_WK,) float64; no allocation)."""
+    if _k_grad_base(q, P, g, wk):
+        _k_grad_tail(q, P, g, wk)
+
+
+def _k_grad_base(q, P, g, wk):
+    """The gradient's terms that depend on q[0:6] only (bellows, gravity, push, Prony, Mullins)
+    into g[0:6]; returns whether the dynamics terms (:func:`_k_grad_tail`) are on."""
     f0, f1, f2 = q[0], q[1], q[2]
     t2 = f0 * f0 + f1 * f1 + f2 * f2
     a, b, cc, be, ga = _k_coeffs(t2)
@@ -1053,28 +1060,39 @@ def _k_grad_w(q, P, g, wk):
     if dyn:
         g[0] += P[56] + P[58] * f0 + eb * P[27] * f0
         g[1] += P[57] + P[58] * f1 + eb * P[27] * f1
-        nq = len(q)
-        if nq > 6:  # payload pendulum: point mass q[6:9] on an elastic link from the pivot R h
-            for i in range(3):
-                Ra[i] = R[i, 0] * P[73] + R[i, 1] * P[74] + R[i, 2] * P[75]  # R h
-                d[i] = q[6 + i] - q[3 + i] - Ra[i]
-            dl = np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
-            fl = P[63] * (dl - P[69]) / dl
-            for i in range(3):
-                w[i] = fl * d[i]  # force on the pivot, towards the payload
-                g[6 + i] = w[i] - P[70 + i]
-                g[3 + i] -= w[i]
-            t0 = Ra[1] * w[2] - Ra[2] * w[1]
-            t1 = Ra[2] * w[0] - Ra[0] * w[2]
-            t2 = Ra[0] * w[1] - Ra[1] * w[0]
-            for i in range(3):
-                g[i] -= Jl[0, i] * t0 + Jl[1, i] * t1 + Jl[2, i] * t2
-        if P[67] != 0.0:  # inertia: Mc (q - y)
-            for i in range(nq):
-                s = 0.0
-                for j in range(nq):
-                    s += P[76 + 9 * i + j] * (q[j] - P[157 + j])
-                g[i] += s + P[167 + i]
+    return dyn
+
+
+def _k_grad_tail(q, P, g, wk):
+    """The payload-pendulum and inertia terms of the gradient, added to g: R and J_l of q[0:3]
+    in wk[18:36] as :func:`_k_grad_base` left them (they depend on q[0:3] only)."""
+    R = wk[18:27].reshape((3, 3))
+    Jl = wk[27:36].reshape((3, 3))
+    Ra = wk[45:48]
+    d = wk[48:51]
+    w = wk[60:63]
+    nq = len(q)
+    if nq > 6:  # payload pendulum: point mass q[6:9] on an elastic link from the pivot R h
+        for i in range(3):
+            Ra[i] = R[i, 0] * P[73] + R[i, 1] * P[74] + R[i, 2] * P[75]  # R h
+            d[i] = q[6 + i] - q[3 + i] - Ra[i]
+        dl = np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+        fl = P[63] * (dl - P[69]) / dl
+        for i in range(3):
+            w[i] = fl * d[i]  # force on the pivot, towards the payload
+            g[6 + i] = w[i] - P[70 + i]
+            g[3 + i] -= w[i]
+        t0 = Ra[1] * w[2] - Ra[2] * w[1]
+        t1 = Ra[2] * w[0] - Ra[0] * w[2]
+        t2 = Ra[0] * w[1] - Ra[1] * w[0]
+        for i in range(3):
+            g[i] -= Jl[0, i] * t0 + Jl[1, i] * t1 + Jl[2, i] * t2
+    if P[67] != 0.0:  # inertia: Mc (q - y)
+        for i in range(nq):
+            s = 0.0
+            for j in range(nq):
+                s += P[76 + 9 * i + j] * (q[j] - P[157 + j])
+            g[i] += s + P[167 + i]
 
 
 def _k_grad_hess(q, P, g, H):
@@ -1083,8 +1101,15 @@ def _k_grad_hess(q, P, g, H):
 
 def _k_grad_hess_w(q, P, g, H, wk):
     """:func:`_k_grad_hess` with the temporaries in ``wk`` ((_WK,) float64, q of at most 9)."""
-    _k_grad_w(q, P, g, wk)
     n = len(q)
+    dyn = _k_grad_base(q, P, g, wk)
+    gb = wk[96:102]  # the q[0:6] part and its R, J_l: unchanged by steps of the payload coordinates
+    for i in range(6):
+        gb[i] = g[i]
+    for i in range(18):
+        wk[102 + i] = wk[18 + i]
+    if dyn:
+        _k_grad_tail(q, P, g, wk)
     gp = wk[63:63 + n]
     gm = wk[72:72 + n]
     qq = wk[81:81 + n]
@@ -1092,10 +1117,22 @@ def _k_grad_hess_w(q, P, g, H, wk):
         qq[j] = q[j]
     for j in range(n):
         h = 1e-6 if j < 3 else 1e-7
-        qq[j] = q[j] + h
-        _k_grad_w(qq, P, gp, wk)
-        qq[j] = q[j] - h
-        _k_grad_w(qq, P, gm, wk)
+        if j >= 6 and dyn:  # the same values as the full gradient, without its q[0:6] part again
+            for i in range(18):
+                wk[18 + i] = wk[102 + i]
+            qq[j] = q[j] + h
+            for i in range(6):
+                gp[i] = gb[i]
+            _k_grad_tail(qq, P, gp, wk)
+            qq[j] = q[j] - h
+            for i in range(6):
+                gm[i] = gb[i]
+            _k_grad_tail(qq, P, gm, wk)
+        else:
+            qq[j] = q[j] + h
+            _k_grad_w(qq, P, gp, wk)
+            qq[j] = q[j] - h
+            _k_grad_w(qq, P, gm, wk)
         qq[j] = q[j]
         for i in range(n):
             H[j, i] = (gp[i] - gm[i]) / (2 * h)
@@ -1723,7 +1760,7 @@ def _fast_kernels() -> dict[str, Any] | None:
     return _FAST
 
 
-_KERNELS = ("_k_coeffs", "_k_norm", "_k_grad_w", "_k_grad", "_k_grad_hess_w", "_k_grad_hess", "_k_newton",
+_KERNELS = ("_k_coeffs", "_k_norm", "_k_grad_base", "_k_grad_tail", "_k_grad_w", "_k_grad", "_k_grad_hess_w", "_k_grad_hess", "_k_newton",
             "_k_rotjac_w", "_k_rotjac", "_k_rubber", "_k_mass_w", "_k_mass", "_k_dyn_solve", "_k_rotmat",
             "_k_run_frames")
 
