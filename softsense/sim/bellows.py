@@ -37,7 +37,6 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
-from scipy.optimize import least_squares
 
 from softsense.errors import ConfigError, FitError
 from softsense.sim.shell_mesh import ChamberMesh
@@ -305,6 +304,8 @@ def fit_bellows_laws(samples: BellowsSamples, *, free_length: float, torsion_sti
         raise FitError("axial samples contain non-finite values")
     if area_eff is None and not np.any(np.abs(f) > 0):
         raise FitError("free-elongation samples alone cannot fix A_eff: add loaded/blocked samples or pass area_eff")
+    from scipy.optimize import least_squares  # only the fit needs scipy (not the simulate path)
+
     L0 = float(free_length)
     fscale = max(np.max(np.abs(p)) * (area_eff or 1e-3), np.max(np.abs(f)), 1e-9)
 
