@@ -484,6 +484,43 @@ def _relax_kernel():
 
 
 _RELAX = None
+_LOWPASS = None
+
+
+def _low_pass(x: np.ndarray, a: float, z0: np.ndarray) -> np.ndarray:
+    """First-order low pass y[k] = a y[k-1] + (1 - a) x[k] of x (T, C) along time, from the
+    state z0 (C,) = a y[-1]: ``scipy.signal.lfilter([1 - a], [1, -a], x, axis=0, zi=z0[None])``
+    bit for bit (its direct form II transposed: y = z + b0 x, z = x b1 - y a1 with b1 = 0,
+    a1 = -a, i.e. z = a y exactly; tested), without importing scipy.signal (~1 s of start-up)."""
+    global _LOWPASS
+    x = np.ascontiguousarray(x, dtype=np.float64)
+    z0 = np.ascontiguousarray(np.broadcast_to(np.asarray(z0, dtype=np.float64), (x.shape[1],)))
+    from softsense._numba import numba_disabled
+
+    out = np.empty_like(x)
+    if not numba_disabled():
+        try:
+            if _LOWPASS is None:
+                from numba import njit
+
+                @njit(cache=True)
+                def low_pass(x, a, b0, z0, out):  # pragma: no cover - numba
+                    T, C = x.shape
+                    for c in range(C):
+                        z = z0[c]
+                        for k in range(T):
+                            y = z + b0 * x[k, c]
+                            out[k, c] = y
+                            z = y * a
+
+                _LOWPASS = low_pass
+            _LOWPASS(x, a, 1.0 - a, z0, out)
+            return out
+        except ImportError:
+            pass
+    from scipy.signal import lfilter
+
+    return lfilter([1.0 - a], [1.0, -a], x, axis=0, zi=z0[None, :])[0]
 
 
 def simulate_sensors(model: LdrModel, irradiance: np.ndarray, mech_rate: float, adc_rate: float = 1000.0,
@@ -521,11 +558,9 @@ def simulate_sensors(model: LdrModel, irradiance: np.ndarray, mech_rate: float, 
     # light history: exact first-order low pass of E (held over each step), from the initial state
     mem = None
     if model.memory_scale:
-        from scipy.signal import lfilter
-
         a = float(np.exp(-dt / model.memory_tau_s))
         h0 = e[0] if state is None else np.asarray(state.memory_lux, dtype=np.float64)
-        mem, _ = lfilter([1.0 - a], [1.0, -a], e, axis=0, zi=(a * h0)[None, :])
+        mem = _low_pass(e, a, a * h0)
     if state is None:
         g0 = ldr_steady_conductance(model, e[0], e[0], None if temp is None else temp[0])
         st = LdrState(g0, e[0].copy(), model.slow_fraction * g0)

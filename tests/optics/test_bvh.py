@@ -95,3 +95,24 @@ def test_fast_direct_batch_equals_per_frame_direct():
     K = ref.shape[1]
     u = np.stack([unoccluded_direct(_sensor_arrays(sc.fast), Tb[n])[0][:K] for n in range(len(tws))])
     assert np.all(ref <= u * (1 + 1e-9)) and np.any(ref < u * (1 - 1e-3))
+
+
+def test_ldr_low_pass_equals_lfilter(monkeypatch):
+    """The LDR light-history low pass (compiled recursion) is scipy's lfilter bit for bit, and
+    its numpy fallback is lfilter itself."""
+    from scipy.signal import lfilter
+
+    from softsense.optics.ldr import _low_pass
+
+    rng = np.random.default_rng(4)
+    x = np.exp(rng.uniform(-6, 8, (5000, 7)))
+    x[100:120] = 0.0
+    a = float(np.exp(-1e-3 / 1200.0))
+    z0 = a * x[0]
+    ref = lfilter([1.0 - a], [1.0, -a], x, axis=0, zi=z0[None, :])[0]
+    np.testing.assert_array_equal(_low_pass(x, a, z0), ref)
+    a2 = float(np.exp(-1e-3 / 0.05))  # a fast filter: the state matters
+    np.testing.assert_array_equal(_low_pass(x, a2, 3.0 * np.ones(7)),
+                                  lfilter([1.0 - a2], [1.0, -a2], x, axis=0, zi=3.0 * np.ones((1, 7)))[0])
+    monkeypatch.setenv("SOFTSENSE_NO_NUMBA", "1")
+    np.testing.assert_array_equal(_low_pass(x, a, z0), ref)
