@@ -49,10 +49,10 @@ def main() -> int:
         wall, cpu = _cli(args.duration, args.seed, d, env)
         from softsense.synth.commands import simulate_to_files
 
-        simulate_to_files("joint", duration=1.0, seed=99, out=d)
+        simulate_to_files("joint", duration=1.0, seed=99, out=d, reuse=False)
         pr = cProfile.Profile()
         pr.enable()
-        rec = simulate_to_files("joint", duration=args.duration, seed=args.seed, out=d)[0]
+        rec = simulate_to_files("joint", duration=args.duration, seed=args.seed, out=d, reuse=False)[0]
         pr.disable()
     st = pstats.Stats(pr).stats
     cum = {}
