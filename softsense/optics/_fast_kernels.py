@@ -55,7 +55,9 @@ import math
 import numba
 import numpy as np
 
-__all__ = ["gather", "plan"]
+from softsense.optics._ray_kernels import occluded_bvh, refit, triangles
+
+__all__ = ["gather", "plan", "direct_batch", "unoccluded_sums"]
 
 _jit = numba.njit(cache=True, error_model="numpy")
 
@@ -523,3 +525,81 @@ def gather(vis, i_d, i_l, i_g, P, lp, gp, e_dir, ia, e_a, k_a, sp_a, n_a, s_cham
             diffuse[c, k] = dacc
             specular[c, k] = sacc
     return direct, diffuse, specular
+
+
+@_jit
+def direct_batch(V, faces, Tb, led_body, led_pos, led_dir, led_i0, led_m, led_w, rx_body, rx_pts, rx_nrm, rx_valid, G,
+                 s_face, s_bary, s_frac, s_cham, s_patch, rep_face, p_cham, eps, s_rho, s_f0, s_gloss, rx_w, perm, left,
+                 start, count, pad, out):  # pragma: no cover - compiled
+    """The direct term of N frames: per frame ``plan``, the occlusion query on a BVH refit to
+    that frame (``_ray_kernels.occluded_bvh``: the answers of the brute-force engine), ``gather``.
+
+    V (N, NV, 3) m; Tb (N, B, 4, 4) body poses; the FastOptics arrays as for ``plan`` and
+    ``gather``; perm, left, start, count : the BVH topology over ``faces``; pad (m) its box
+    margin. Writes out (N, n_valid) lux, the valid channels in (chamber, LDR) order.
+    (The kernels of ``_ray_kernels`` are compiled into this one: numba's disk cache does not see
+    edits of that file, so clear ``__pycache__`` after changing them.)
+    """
+    N = V.shape[0]
+    F = faces.shape[0]
+    C, K = rx_valid.shape
+    P = rep_face.shape[0]
+    tri = np.empty((F, 9))
+    box = np.empty((F, 6))
+    nbox = np.empty((left.shape[0], 6))
+    for n in range(N):
+        Vn = V[n]
+        (lp, gp, e_dir, ia, e_a, k_a, sp_a, n_a, org, u, tmax, i_d, i_l, i_g) = plan(
+            Vn, faces, Tb[n], led_body, led_pos, led_dir, led_i0, led_m, led_w, rx_body, rx_pts, rx_nrm, rx_valid, G,
+            s_face, s_bary, s_frac, s_cham, s_patch, rep_face, p_cham, eps)
+        if F > 0 and org.shape[0] > 0:
+            triangles(Vn, faces, tri, box)
+            refit(tri, box, perm, left, start, count, nbox)
+            vis = ~occluded_bvh(org, u, tmax, tri, box, perm, left, start, count, nbox, pad)
+        else:
+            vis = np.ones(org.shape[0], dtype=np.bool_)
+        direct, diffuse, specular = gather(vis, i_d, i_l, i_g, P, lp, gp, e_dir, ia, e_a, k_a, sp_a, n_a, s_cham,
+                                           s_patch, s_rho, s_f0, s_gloss, rx_w, K, G)
+        j = 0
+        for c in range(C):
+            for k in range(K):
+                if rx_valid[c, k]:
+                    out[n, j] = direct[c, k]
+                    j += 1
+
+
+@_jit
+def unoccluded_sums(lp, ld, qp, qn, mask, i0, m, w):  # pragma: no cover - compiled
+    """The unoccluded direct term before the face-point rule, as the vectorised numpy of
+    ``softsense.synth.tables.OpticsTables._unoccluded_fast_batch`` computes it (the same
+    expressions in the same order).
+
+    lp, ld (T, C, L, 3) LED points (m) and unit axes, robot frame; qp, qn (C, KQ, 3) LDR face
+    points (m) and their LDRs' normals; mask (C, KQ) float64 1/0 (padding); i0 (C, L) cd;
+    m, w (C, L, NL) lobe exponents and weights. Returns (T, C, KQ) lux summed over the LEDs.
+    """
+    T, C, L = lp.shape[0], lp.shape[1], lp.shape[2]
+    KQ = qp.shape[1]
+    NL = m.shape[2]
+    out = np.empty((T, C, KQ))
+    for t in range(T):
+        for c in range(C):
+            for q in range(KQ):
+                acc = 0.0
+                for l in range(L):
+                    d0 = qp[c, q, 0] - lp[t, c, l, 0]
+                    d1 = qp[c, q, 1] - lp[t, c, l, 1]
+                    d2 = qp[c, q, 2] - lp[t, c, l, 2]
+                    rd2 = d0 * d0 + d1 * d1 + d2 * d2
+                    rd = math.sqrt(rd2)
+                    ct = (d0 * ld[t, c, l, 0] + d1 * ld[t, c, l, 1] + d2 * ld[t, c, l, 2]) / rd
+                    ct = min(max(ct, 0.0), 1.0)
+                    e = w[c, l, 0] * ct ** m[c, l, 0]
+                    for j in range(1, NL):
+                        e = e + w[c, l, j] * ct ** m[c, l, j]
+                    cr = -(d0 * qn[c, q, 0] + d1 * qn[c, q, 1] + d2 * qn[c, q, 2]) / rd
+                    e = e * (i0[c, l] * max(cr, 0.0) / rd2)
+                    e = e * mask[c, q]
+                    acc = e if l == 0 else acc + e
+                out[t, c, q] = acc
+    return out

@@ -61,10 +61,14 @@ __all__ = [
     "joint_chamber_meshes",
     "joint_state_from_q",
     "step",
+    "step_frames",
+    "FrameRun",
     "solve_equilibrium",
     "joint_energy",
     "joint_gradient",
     "bellows_twists",
+    "bellows_twists_batch",
+    "joint_marker_positions_batch",
     "bellows_lengths",
     "joint_marker_positions",
     "JointRun",
@@ -922,26 +926,44 @@ _k_coeffs_py = _k_coeffs
 
 def _k_grad(q, P, g):
     """Gradient dE/dq into g (6,), scalar code (compiled by numba when available)."""
+    _k_grad_w(q, P, g, np.empty(_WK))
+
+
+_WK = 128  # floats of the work buffer of _k_grad_w / _k_grad_hess_w / _k_mass_w
+
+
+def _k_grad_w(q, P, g, wk):
+    """:func:`_k_grad` with its temporaries in ``wk`` ((_WK,) float64; no allocation)."""
+    if _k_grad_base(q, P, g, wk):
+        _k_grad_tail(q, P, g, wk)
+
+
+def _k_grad_base(q, P, g, wk):
+    """The gradient's terms that depend on q[0:6] only (bellows, gravity, push, Prony, Mullins)
+    into g[0:6]; returns whether the dynamics terms (:func:`_k_grad_tail`) are on."""
     f0, f1, f2 = q[0], q[1], q[2]
     t2 = f0 * f0 + f1 * f1 + f2 * f2
     a, b, cc, be, ga = _k_coeffs(t2)
-    W = np.zeros((3, 3))
+    W = wk[0:9].reshape((3, 3))
+    W[0, 0] = 0.0
+    W[1, 1] = 0.0
+    W[2, 2] = 0.0
     W[0, 1] = -f2
     W[0, 2] = f1
     W[1, 0] = f2
     W[1, 2] = -f0
     W[2, 0] = -f1
     W[2, 1] = f0
-    WW = np.zeros((3, 3))
+    WW = wk[9:18].reshape((3, 3))
     for i in range(3):
         for j in range(3):
             s = 0.0
             for k in range(3):
                 s += W[i, k] * W[k, j]
             WW[i, j] = s
-    R = np.empty((3, 3))
-    Jl = np.empty((3, 3))
-    Ji = np.empty((3, 3))
+    R = wk[18:27].reshape((3, 3))
+    Jl = wk[27:36].reshape((3, 3))
+    Ji = wk[36:45].reshape((3, 3))
     for i in range(3):
         for j in range(3):
             e = 1.0 if i == j else 0.0
@@ -970,12 +992,12 @@ def _k_grad(q, P, g):
     s2x = 0.0
     s2y = 0.0
     s2z = 0.0
-    Ra = np.empty(3)
-    d = np.empty(3)
-    v = np.empty(3)
-    gv = np.empty(3)
-    u = np.empty(3)
-    w = np.empty(3)
+    Ra = wk[45:48]
+    d = wk[48:51]
+    v = wk[51:54]
+    gv = wk[54:57]
+    u = wk[57:60]
+    w = wk[60:63]
     for k in range(3):
         for i in range(3):
             Ra[i] = R[i, 0] * P[3 * k] + R[i, 1] * P[3 * k + 1] + R[i, 2] * P[3 * k + 2]
@@ -1038,42 +1060,79 @@ def _k_grad(q, P, g):
     if dyn:
         g[0] += P[56] + P[58] * f0 + eb * P[27] * f0
         g[1] += P[57] + P[58] * f1 + eb * P[27] * f1
-        nq = len(q)
-        if nq > 6:  # payload pendulum: point mass q[6:9] on an elastic link from the pivot R h
-            for i in range(3):
-                Ra[i] = R[i, 0] * P[73] + R[i, 1] * P[74] + R[i, 2] * P[75]  # R h
-                d[i] = q[6 + i] - q[3 + i] - Ra[i]
-            dl = np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
-            fl = P[63] * (dl - P[69]) / dl
-            for i in range(3):
-                w[i] = fl * d[i]  # force on the pivot, towards the payload
-                g[6 + i] = w[i] - P[70 + i]
-                g[3 + i] -= w[i]
-            t0 = Ra[1] * w[2] - Ra[2] * w[1]
-            t1 = Ra[2] * w[0] - Ra[0] * w[2]
-            t2 = Ra[0] * w[1] - Ra[1] * w[0]
-            for i in range(3):
-                g[i] -= Jl[0, i] * t0 + Jl[1, i] * t1 + Jl[2, i] * t2
-        if P[67] != 0.0:  # inertia: Mc (q - y)
-            for i in range(nq):
-                s = 0.0
-                for j in range(nq):
-                    s += P[76 + 9 * i + j] * (q[j] - P[157 + j])
-                g[i] += s + P[167 + i]
+    return dyn
+
+
+def _k_grad_tail(q, P, g, wk):
+    """The payload-pendulum and inertia terms of the gradient, added to g: R and J_l of q[0:3]
+    in wk[18:36] as :func:`_k_grad_base` left them (they depend on q[0:3] only)."""
+    R = wk[18:27].reshape((3, 3))
+    Jl = wk[27:36].reshape((3, 3))
+    Ra = wk[45:48]
+    d = wk[48:51]
+    w = wk[60:63]
+    nq = len(q)
+    if nq > 6:  # payload pendulum: point mass q[6:9] on an elastic link from the pivot R h
+        for i in range(3):
+            Ra[i] = R[i, 0] * P[73] + R[i, 1] * P[74] + R[i, 2] * P[75]  # R h
+            d[i] = q[6 + i] - q[3 + i] - Ra[i]
+        dl = np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+        fl = P[63] * (dl - P[69]) / dl
+        for i in range(3):
+            w[i] = fl * d[i]  # force on the pivot, towards the payload
+            g[6 + i] = w[i] - P[70 + i]
+            g[3 + i] -= w[i]
+        t0 = Ra[1] * w[2] - Ra[2] * w[1]
+        t1 = Ra[2] * w[0] - Ra[0] * w[2]
+        t2 = Ra[0] * w[1] - Ra[1] * w[0]
+        for i in range(3):
+            g[i] -= Jl[0, i] * t0 + Jl[1, i] * t1 + Jl[2, i] * t2
+    if P[67] != 0.0:  # inertia: Mc (q - y)
+        for i in range(nq):
+            s = 0.0
+            for j in range(nq):
+                s += P[76 + 9 * i + j] * (q[j] - P[157 + j])
+            g[i] += s + P[167 + i]
 
 
 def _k_grad_hess(q, P, g, H):
-    _k_grad(q, P, g)
+    _k_grad_hess_w(q, P, g, H, np.empty(_WK))
+
+
+def _k_grad_hess_w(q, P, g, H, wk):
+    """:func:`_k_grad_hess` with the temporaries in ``wk`` ((_WK,) float64, q of at most 9)."""
     n = len(q)
-    gp = np.empty(n)
-    gm = np.empty(n)
-    qq = q.copy()
+    dyn = _k_grad_base(q, P, g, wk)
+    gb = wk[96:102]  # the q[0:6] part and its R, J_l: unchanged by steps of the payload coordinates
+    for i in range(6):
+        gb[i] = g[i]
+    for i in range(18):
+        wk[102 + i] = wk[18 + i]
+    if dyn:
+        _k_grad_tail(q, P, g, wk)
+    gp = wk[63:63 + n]
+    gm = wk[72:72 + n]
+    qq = wk[81:81 + n]
+    for j in range(n):
+        qq[j] = q[j]
     for j in range(n):
         h = 1e-6 if j < 3 else 1e-7
-        qq[j] = q[j] + h
-        _k_grad(qq, P, gp)
-        qq[j] = q[j] - h
-        _k_grad(qq, P, gm)
+        if j >= 6 and dyn:  # the same values as the full gradient, without its q[0:6] part again
+            for i in range(18):
+                wk[18 + i] = wk[102 + i]
+            qq[j] = q[j] + h
+            for i in range(6):
+                gp[i] = gb[i]
+            _k_grad_tail(qq, P, gp, wk)
+            qq[j] = q[j] - h
+            for i in range(6):
+                gm[i] = gb[i]
+            _k_grad_tail(qq, P, gm, wk)
+        else:
+            qq[j] = q[j] + h
+            _k_grad_w(qq, P, gp, wk)
+            qq[j] = q[j] - h
+            _k_grad_w(qq, P, gm, wk)
         qq[j] = q[j]
         for i in range(n):
             H[j, i] = (gp[i] - gm[i]) / (2 * h)
@@ -1116,11 +1175,15 @@ def _k_newton(q0, active, P):
     n = np.zeros(3)
     reuse = P[166] != 0.0  # modified Newton: the Hessian of the first iteration (inertia-dominated steps)
     have_h = False
+    wk = np.empty(_WK)
+    dq = np.empty(nq)
+    Lh = np.zeros((nq, nq))
+    y = np.empty(nq)
     for it in range(1, max_it + 1):
         if reuse and have_h:
-            _k_grad(q, P, g)
+            _k_grad_w(q, P, g, wk)
         else:
-            _k_grad_hess(q, P, g, H)
+            _k_grad_hess_w(q, P, g, H, wk)
             have_h = True
         ok = True
         for i in range(nq):
@@ -1163,7 +1226,6 @@ def _k_newton(q0, active, P):
                     q[3 + i] *= Lc / dist
             return q, max(lam, 0.0), active, True, it, res
         backtracks = 0
-        dq = np.empty(nq)
         if active:
             K = np.zeros((nq + 1, nq + 1))
             for i in range(nq):
@@ -1183,8 +1245,8 @@ def _k_newton(q0, active, P):
                 dq[i] = sol[i]
         else:
             posdef = True
-            # Cholesky by hand (numba's cholesky raises on failure, which we cannot catch cheaply)
-            Lh = np.zeros((nq, nq))
+            # Cholesky by hand (numba's cholesky raises on failure, which we cannot catch cheaply);
+            # Lh is reused between iterations: only its lower triangle, written here, is read
             for i in range(nq):
                 for j in range(i + 1):
                     s = H[i, j]
@@ -1200,7 +1262,6 @@ def _k_newton(q0, active, P):
                 if not posdef:
                     break
             if posdef:
-                y = np.empty(nq)
                 for i in range(nq):
                     s = -g[i]
                     for k in range(i):
@@ -1242,9 +1303,16 @@ def _k_newton(q0, active, P):
 
 def _k_rotjac(q, R, Jl, Ji):
     """R = exp(phi), left Jacobian and inverse left Jacobian of phi = q[0:3] into (3, 3) arrays."""
+    _k_rotjac_w(q, R, Jl, Ji, np.empty((3, 3)))
+
+
+def _k_rotjac_w(q, R, Jl, Ji, W):
+    """:func:`_k_rotjac` with the skew matrix in W (3, 3) (no allocation)."""
     f0, f1, f2 = q[0], q[1], q[2]
     a, b, cc, be, ga = _k_coeffs(f0 * f0 + f1 * f1 + f2 * f2)
-    W = np.zeros((3, 3))
+    W[0, 0] = 0.0
+    W[1, 1] = 0.0
+    W[2, 2] = 0.0
     W[0, 1] = -f2
     W[0, 2] = f1
     W[1, 0] = f2
@@ -1284,13 +1352,18 @@ def _k_rubber(q, P, e, w):
 def _k_mass(q, Pm, M):
     """Generalised mass matrix into M (n, n), n = 6 or 9 (see _mass_matrix). Pm (18,): top mass,
     top COM (3), top inertia (9, row-major), payload COM (3), payload mass, pendulum flag."""
-    R = np.empty((3, 3))
-    Jl = np.empty((3, 3))
-    Ji = np.empty((3, 3))
-    _k_rotjac(q, R, Jl, Ji)
+    _k_mass_w(q, Pm, M, np.empty(_WK))
+
+
+def _k_mass_w(q, Pm, M, wk):
+    """:func:`_k_mass` with its temporaries in ``wk`` ((_WK,) float64; no allocation)."""
+    R = wk[0:9].reshape((3, 3))
+    Jl = wk[9:18].reshape((3, 3))
+    Ji = wk[18:27].reshape((3, 3))
+    _k_rotjac_w(q, R, Jl, Ji, wk[27:36].reshape((3, 3)))
     m = Pm[0]
-    c = np.empty(3)
-    Ic = np.empty((3, 3))
+    c = wk[36:39]
+    Ic = wk[39:48].reshape((3, 3))
     for i in range(3):
         c[i] = Pm[1 + i]
         for j in range(3):
@@ -1298,11 +1371,11 @@ def _k_mass(q, Pm, M):
     mp = Pm[16]
     pend = Pm[17] != 0.0
     if (not pend) and mp > 0:
-        cn = np.empty(3)
+        cn = wk[48:51]
         for i in range(3):
             cn[i] = (m * c[i] + mp * Pm[13 + i]) / (m + mp)
-        r0 = np.empty(3)
-        r1 = np.empty(3)
+        r0 = wk[51:54]
+        r1 = wk[54:57]
         for i in range(3):
             r0[i] = c[i] - cn[i]
             r1[i] = Pm[13 + i] - cn[i]
@@ -1315,10 +1388,13 @@ def _k_mass(q, Pm, M):
         m = m + mp
         for i in range(3):
             c[i] = cn[i]
-    rc = np.empty(3)
+    rc = wk[57:60]
     for i in range(3):
         rc[i] = R[i, 0] * c[0] + R[i, 1] * c[1] + R[i, 2] * c[2]
-    S = np.zeros((3, 3))
+    S = wk[60:69].reshape((3, 3))
+    S[0, 0] = 0.0
+    S[1, 1] = 0.0
+    S[2, 2] = 0.0
     S[0, 1] = -rc[2]
     S[0, 2] = rc[1]
     S[1, 0] = rc[2]
@@ -1326,8 +1402,8 @@ def _k_mass(q, Pm, M):
     S[2, 0] = -rc[1]
     S[2, 1] = rc[0]
     rr = rc[0] * rc[0] + rc[1] * rc[1] + rc[2] * rc[2]
-    T = np.empty((3, 3))  # R Ic R^T + m (|rc|^2 I - rc rc^T)
-    U = np.empty((3, 3))
+    T = wk[69:78].reshape((3, 3))  # R Ic R^T + m (|rc|^2 I - rc rc^T)
+    U = wk[78:87].reshape((3, 3))
     for i in range(3):
         for j in range(3):
             s = 0.0
@@ -1399,6 +1475,7 @@ def _k_dyn_solve(x, v, bax, bbe, ref_e, ref_b, wmax, beta, tau, P, Pm, pr0, pr1,
     R = np.empty((3, 3))
     Jl = np.empty((3, 3))
     Ji = np.empty((3, 3))
+    wk = np.empty(_WK)
     for k in range(1, n_sub + 1):
         t = k / n_sub
         for i in range(3):
@@ -1450,7 +1527,7 @@ def _k_dyn_solve(x, v, bax, bbe, ref_e, ref_b, wmax, beta, tau, P, Pm, pr0, pr1,
         if inertia:
             for i in range(n):
                 y[i] = x[i] + th * h * v[i]
-            _k_mass(y, Pm, M)
+            _k_mass_w(y, Pm, M, wk)
             c2 = 1.0 / (th * h) ** 2
             for i in range(9):
                 for j in range(9):
@@ -1463,9 +1540,9 @@ def _k_dyn_solve(x, v, bax, bbe, ref_e, ref_b, wmax, beta, tau, P, Pm, pr0, pr1,
             for kk in range(3):
                 yy[:] = y
                 yy[kk] = y[kk] + 1e-6
-                _k_mass(yy, Pm, Mp)
+                _k_mass_w(yy, Pm, Mp, wk)
                 yy[kk] = y[kk] - 1e-6
-                _k_mass(yy, Pm, Mm)
+                _k_mass_w(yy, Pm, Mm, wk)
                 quad = 0.0
                 for i in range(n):
                     s = 0.0
@@ -1523,6 +1600,137 @@ def _k_dyn_solve(x, v, bax, bbe, ref_e, ref_b, wmax, beta, tau, P, Pm, pr0, pr1,
     return True, total_it, res, lam, active
 
 
+def _k_rotmat(w, R):
+    """exp(w) into R (3, 3): the same expressions as :func:`_rotvec_matrix` (scalar code)."""
+    w0, w1, w2 = w[0], w[1], w[2]
+    a, b, _, _, _ = _k_coeffs(w0 * w0 + w1 * w1 + w2 * w2)
+    R[0, 0] = 1 - b * (w1 * w1 + w2 * w2)
+    R[0, 1] = -a * w2 + b * w0 * w1
+    R[0, 2] = a * w1 + b * w0 * w2
+    R[1, 0] = a * w2 + b * w0 * w1
+    R[1, 1] = 1 - b * (w0 * w0 + w2 * w2)
+    R[1, 2] = -a * w0 + b * w1 * w2
+    R[2, 0] = -a * w1 + b * w0 * w2
+    R[2, 1] = a * w0 + b * w1 * w2
+    R[2, 2] = 1 - b * (w0 * w0 + w1 * w1)
+
+
+def _k_run_frames(a, b, PR, MP, F, DT, fpt, x6, qdot, pend, prate, bax, bbe, ref_e, ref_b, wmax, R, sc, prev_pr,
+                  prev_f, beta, tau, P0, Pm0, S0, C, out_q, out_R, out_ok, out_res, out_it):
+    """Dynamic steps of frames a .. b-1 in a row (``_dyn_step`` with dt > 0 and the compiled solve,
+    ``_dyn_solve_fast``, per frame), the state updated in place.
+
+    PR (T, 3) Pa, MP (T,) kg, F (T, 3) N, DT (T,) s > 0: the frames' inputs; fpt (3,) push point;
+    state: x6 (6,) (rotvec, p), qdot (6,), pend, prate (3,) payload position and rate, bax (K, 3),
+    bbe (K, 2), ref_e (3,), ref_b (2,), wmax (3,), R (3, 3) = exp(rotvec), sc (3,) = cable
+    tension, cable taut, pend valid (0: ``pend`` must be set to the hanging position before a
+    frame with the pendulum swinging); prev_pr, prev_f (3,) the state's inputs; beta, tau,
+    P0, Pm0, S0 : ``_dyn_cache``; C (13,) = top mass, top COM (3), payload COM (3), gravity (3),
+    pendulum, inertia, max substep.
+    Per frame j into out_q (T, 6), out_R (T, 3, 3) (the state after the frame: unchanged where
+    it did not converge), out_ok (T,), out_res (T,) last residual, out_it (T,) iterations.
+    Returns the frame where it stopped: b when done, or j < b when frame j needs ``pend`` set.
+    """
+    K = beta.shape[0]
+    for j in range(a, b):
+        m = MP[j]
+        dt = DT[j]
+        pendj = C[10] != 0.0 and m > 0
+        if pendj and sc[2] == 0.0:
+            return j
+        n_sub = max(1, int(np.ceil(dt / C[12] - 1e-9))) if C[11] != 0.0 else 1
+        m_pay = 0.0 if pendj else m  # _load_terms
+        mt = C[0] + m_pay
+        P = P0.copy()
+        for i in range(3):
+            if mt <= 0:
+                P[33 + i] = 0.0 * C[7 + i]
+                P[39 + i] = 0.0
+            else:
+                P[33 + i] = mt * C[7 + i]
+                P[39 + i] = (C[0] * C[1 + i] + m_pay * C[4 + i]) / mt
+            P[42 + i] = fpt[i]
+        if pendj:
+            P[68] = 1.0
+            for i in range(3):
+                P[70 + i] = m * C[7 + i]
+        Pm = Pm0.copy()
+        Pm[16] = m
+        Pm[17] = 1.0 if pendj else 0.0
+        n = 9 if pendj else 6
+        xs = np.empty(n)
+        vs = np.empty(n)
+        total_it = 0
+        res = np.inf
+        ok = False
+        lam = 0.0
+        act = False
+        tries = 0
+        while tries < 4:
+            for i in range(6):
+                xs[i] = x6[i]
+                vs[i] = qdot[i]
+            if pendj:
+                for i in range(3):
+                    xs[6 + i] = pend[i]
+                    vs[6 + i] = prate[i]
+            S = S0.copy()
+            S[3] = 1.0 if pendj else 0.0
+            S[6] = m
+            S[8] = n_sub
+            S[9] = dt
+            S[11] = sc[1]
+            Pt = P.copy()
+            bax_ = bax.copy()
+            bbe_ = bbe.copy()
+            re_ = ref_e.copy()
+            rb_ = ref_b.copy()
+            wm_ = wmax.copy()
+            ok, it, res, lam, act = _k_dyn_solve(xs, vs, bax_, bbe_, re_, rb_, wm_, beta, tau, Pt, Pm, prev_pr, PR[j],
+                                                 prev_f, F[j], S)
+            total_it += it
+            if ok:
+                break
+            n_sub *= 2
+            tries += 1
+        if ok:
+            for i in range(6):
+                x6[i] = xs[i]
+                qdot[i] = vs[i]
+            if pendj:
+                for i in range(3):
+                    pend[i] = xs[6 + i]
+                    prate[i] = vs[6 + i]
+            else:  # the (massless) link hangs below the pivot: set from x6 where needed
+                sc[2] = 0.0
+                for i in range(3):
+                    prate[i] = vs[3 + i]
+            for i in range(K):
+                for k in range(3):
+                    bax[i, k] = bax_[i, k]
+                for k in range(2):
+                    bbe[i, k] = bbe_[i, k]
+            for i in range(3):
+                ref_e[i] = re_[i]
+                wmax[i] = wm_[i]
+                prev_pr[i] = PR[j, i]
+                prev_f[i] = F[j, i]
+            ref_b[0] = rb_[0]
+            ref_b[1] = rb_[1]
+            sc[0] = lam
+            sc[1] = 1.0 if act else 0.0
+            _k_rotmat(x6, R)
+        out_ok[j] = ok
+        out_res[j] = res
+        out_it[j] = total_it
+        for i in range(6):
+            out_q[j, i] = x6[i]
+        for i in range(3):
+            for k in range(3):
+                out_R[j, i, k] = R[i, k]
+    return b
+
+
 _FAST: dict[str, Any] = {}
 
 
@@ -1547,12 +1755,14 @@ def _fast_kernels() -> dict[str, Any] | None:
     for name in _KERNELS:
         g[name] = jit(g[name])
     _FAST.update(grad=g["_k_grad"], grad_hess=g["_k_grad_hess"], newton=g["_k_newton"], rubber=g["_k_rubber"],
-                 mass=g["_k_mass"], dyn_solve=g["_k_dyn_solve"])
+                 mass=g["_k_mass"], dyn_solve=g["_k_dyn_solve"], rotmat=g["_k_rotmat"],
+                 run_frames=g["_k_run_frames"])
     return _FAST
 
 
-_KERNELS = ("_k_coeffs", "_k_norm", "_k_grad", "_k_grad_hess", "_k_newton", "_k_rotjac", "_k_rubber", "_k_mass",
-            "_k_dyn_solve")
+_KERNELS = ("_k_coeffs", "_k_norm", "_k_grad_base", "_k_grad_tail", "_k_grad_w", "_k_grad", "_k_grad_hess_w", "_k_grad_hess", "_k_newton",
+            "_k_rotjac_w", "_k_rotjac", "_k_rubber", "_k_mass_w", "_k_mass", "_k_dyn_solve", "_k_rotmat",
+            "_k_run_frames")
 
 
 def joint_state_from_q(model: JointModel, q: np.ndarray, inputs: JointInputs, cable_tension: float = 0.0,
@@ -1979,6 +2189,108 @@ def _dyn_step(model: JointModel, state: JointState, inputs: JointInputs, dt: flo
     return StepResult(state, False, total_it, float(last_res), n_sub // 2)
 
 
+class FrameRun(NamedTuple):
+    """States after each of K steps of :func:`step_frames`.
+
+    converged : (K,) bool; q : (K, 6) float64 (rotvec rad, p m) and R : (K, 3, 3) the top frame
+    after each step (the previous state where it did not converge); state : the last state.
+    """
+
+    converged: np.ndarray
+    q: np.ndarray
+    R: np.ndarray
+    state: JointState
+
+
+def step_frames(model: JointModel, state: JointState, pressures: np.ndarray, payload_kg: np.ndarray,
+                force: np.ndarray, force_point: np.ndarray, dts: np.ndarray) -> FrameRun:
+    """K calls of :func:`step` in a row, each from the state the previous one left.
+
+    pressures : (K, 3) float64 Pa; payload_kg : (K,) kg; force : (K, 3) N, robot frame;
+    force_point : (3,) m, top-frame coordinates (the same for all frames); dts : (K,) s.
+    The same states as ``step`` frame by frame (bit for bit: tested); with the history effects
+    on, numba installed and every dt > 0, the frames run in one compiled loop (no per-frame
+    Python), else frame by frame. Inputs out of range raise ConfigError before any step.
+    """
+    PR = np.ascontiguousarray(pressures, dtype=np.float64).reshape(-1, 3)
+    Kf = len(PR)
+    MP = np.ascontiguousarray(np.broadcast_to(np.asarray(payload_kg, dtype=np.float64), (Kf,)))
+    F = np.ascontiguousarray(force, dtype=np.float64).reshape(Kf, 3)
+    X = np.ascontiguousarray(force_point, dtype=np.float64).reshape(3)
+    DT = np.ascontiguousarray(np.broadcast_to(np.asarray(dts, dtype=np.float64), (Kf,)))
+    fast = _fast_kernels() if model.dynamics.enabled else None
+    if fast is None or Kf == 0 or not np.all(DT > 0) or not np.all(np.isfinite(DT)):
+        return _step_frames_loop(model, state, PR, MP, F, X, DT)
+    # the checks of _check_inputs for all frames before the first step (its message for the first bad one)
+    with np.errstate(all="ignore"):
+        tot = PR.sum(axis=1) + F.sum(axis=1) + X.sum() + MP
+        bad = ~np.isfinite(tot) | (PR.max(axis=1) > model.burst_pressure) | (PR.min(axis=1) < -101325.0) \
+            | ~((MP >= 0) & (MP <= model.payload_max + 1e-12))
+    for j in np.flatnonzero(bad)[:1]:
+        _check_inputs(model, JointInputs(PR[j], float(MP[j]), F[j], X))
+    hist = state.hist if state.hist is not None else _initial_history(model, state)
+    c = _dyn_cache(model)
+    Dm = model.dynamics
+    x6 = np.ascontiguousarray(state.q, dtype=np.float64).copy()
+    qdot = np.array(hist.qdot, dtype=np.float64)
+    pend = np.array(hist.pend, dtype=np.float64)
+    prate = np.array(hist.pend_rate, dtype=np.float64)
+    bax = np.ascontiguousarray(hist.branch_ax, dtype=np.float64).copy()
+    bbe = np.ascontiguousarray(hist.branch_bend, dtype=np.float64).copy()
+    ref_e = np.array(hist.ref_strain, dtype=np.float64)
+    ref_b = np.array(hist.ref_bend, dtype=np.float64)
+    wmax = np.array(hist.wmax, dtype=np.float64)
+    R = np.ascontiguousarray(state.R, dtype=np.float64).copy()
+    sc = np.array([float(state.cable_tension), 1.0 if state.cable_taut else 0.0, 1.0])
+    prev = _normalise_inputs(state.inputs)
+    prev_pr, prev_f = prev.pressures.copy(), prev.force.copy()
+    Cm = np.concatenate([[model.top_mass], model.top_com, model.payload_com, model.gravity,
+                         [float(Dm.pendulum), float(Dm.inertia), Dm.max_substep]]).astype(np.float64)
+    out_q = np.empty((Kf, 6))
+    out_R = np.empty((Kf, 3, 3))
+    out_ok = np.zeros(Kf, dtype=np.bool_)
+    out_res = np.empty(Kf)
+    out_it = np.zeros(Kf, dtype=np.int64)
+    j = 0
+    while j < Kf:
+        j = fast["run_frames"](j, Kf, PR, MP, F, DT, X, x6, qdot, pend, prate, bax, bbe, ref_e, ref_b, wmax, R, sc,
+                               prev_pr, prev_f, c["beta"], c["tau"], c["P"], c["Pm"], c["S"], Cm, out_q, out_R, out_ok,
+                               out_res, out_it)
+        if j < Kf:  # the payload starts swinging: from where the link hung (as _dyn_solve_fast sets it)
+            pend[:] = _hanging(model, x6.copy())
+            sc[2] = 1.0
+    for j in np.flatnonzero(~out_ok):
+        log.warning("joint dynamic step did not converge (residual %.3g N) for pressures %s kPa, payload %.3f kg",
+                    out_res[j], np.round(PR[j] / 1e3, 2).tolist(), float(MP[j]))
+    ok_idx = np.flatnonzero(out_ok)
+    if len(ok_idx):
+        jl = int(ok_idx[-1])
+        inputs = _normalise_inputs(JointInputs(PR[jl], float(MP[jl]), F[jl], X))
+        if sc[2] == 0.0:
+            pend = _hanging(model, x6.copy())
+        nh = JointHistory(qdot.copy(), pend.copy(), prate.copy(), bax, bbe, ref_e, ref_b, wmax)
+        final = JointState(x6[:3].copy(), R.copy(), x6[3:6].copy(), float(sc[0]), bool(sc[1] != 0.0), inputs, nh)
+    else:
+        final = state
+    return FrameRun(out_ok, out_q, out_R, final)
+
+
+def _step_frames_loop(model: JointModel, state: JointState, PR: np.ndarray, MP: np.ndarray, F: np.ndarray,
+                      X: np.ndarray, DT: np.ndarray) -> FrameRun:
+    """:func:`step_frames` frame by frame with :func:`step` (the reference)."""
+    Kf = len(PR)
+    ok = np.zeros(Kf, dtype=bool)
+    q = np.empty((Kf, 6))
+    R = np.empty((Kf, 3, 3))
+    st = state
+    for j in range(Kf):
+        res = step(model, st, JointInputs(PR[j], float(MP[j]), F[j], X), dt=float(DT[j]))
+        ok[j] = res.converged
+        st = res.state
+        q[j], R[j] = st.q, st.R
+    return FrameRun(ok, q, R, st)
+
+
 _DCACHE: "weakref.WeakKeyDictionary[JointModel, dict]" = None  # type: ignore[assignment]
 
 
@@ -2139,6 +2451,22 @@ def bellows_twists(model: JointModel, state: JointState) -> np.ndarray:
     q = state.q[None]
     phi, pos, R, Jl, Jinv, WW, be, ga, Ra, d, v = _kinematics(model, q)
     return np.concatenate([np.repeat(phi, 3, axis=0), v[0]], axis=1)
+
+
+def bellows_twists_batch(model: JointModel, q: np.ndarray) -> np.ndarray:
+    """:func:`bellows_twists` of K states at once: q (K, 6) float64 (rotvec rad, p m) -> (K, 3, 6)."""
+    q = np.ascontiguousarray(q, dtype=np.float64).reshape(-1, 6)
+    phi, pos, R, Jl, Jinv, WW, be, ga, Ra, d, v = _kinematics(model, q)
+    return np.concatenate([np.repeat(phi[:, None, :], 3, axis=1), v], axis=2)
+
+
+def joint_marker_positions_batch(model: JointModel, q: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """:func:`joint_marker_positions` of K states: q (K, 6), R (K, 3, 3) -> (K, 6, 3) m, robot frame."""
+    q = np.asarray(q, dtype=np.float64).reshape(-1, 6)
+    out = np.empty((len(q), 6, 3))
+    out[:, :3] = model.bottom_markers
+    out[:, 3:] = model.top_markers @ np.asarray(R, dtype=np.float64).transpose(0, 2, 1) + q[:, None, 3:6]
+    return out
 
 
 def bellows_lengths(model: JointModel, state: JointState) -> np.ndarray:
