@@ -196,9 +196,9 @@ def _to_frames(idx: np.ndarray, T: int, truth_s: np.ndarray, irr_s: np.ndarray,
         return truth_s, irr_s, conv_s
     t = np.arange(T, dtype=np.float64)
     if len(idx) >= 4:
-        from scipy.interpolate import PchipInterpolator
+        from softsense._numerics import pchip
 
-        truth = PchipInterpolator(idx.astype(np.float64), truth_s, axis=0)(t)
+        truth = pchip(idx.astype(np.float64), truth_s, t)
     else:
         truth = np.stack([np.stack([np.interp(t, idx, truth_s[:, m, d]) for d in range(3)], axis=1)
                           for m in range(truth_s.shape[1])], axis=1)
