@@ -35,6 +35,13 @@ differs from the simulated one. Three strategies:
     every weight, at the pre-training learning rate (1e-3): a warm start rather than a
     gentle adaptation; with enough real data it becomes training from scratch from a good
     initialisation.
+``l2sp``
+    ``warm`` with an L2-SP penalty (Li, Grandvalet, Davoine, "Explicit inductive bias for
+    transfer learning with convolutional networks", ICML 2018): ``alpha / 2 ||w - w0||^2``
+    towards the pre-trained weights ``w0`` instead of towards zero, added to the loss of each
+    minibatch (as a gradient term ``alpha (w - w0)``; the reported losses are the data loss).
+    ``alpha`` (``l2sp_alpha``) defaults to the paper's 0.1, not tuned here. Every weight may
+    move, but only as far as the real data pay for.
 
 :func:`finetune_auto` runs several strategies and keeps one by a documented rule (the
 lowest validation error on the *real* validation split, preferring the strategy with fewer
@@ -59,13 +66,16 @@ import numpy as np
 
 from softsense.errors import ConfigError, LayoutMismatchError
 
-__all__ = ["STRATEGIES", "DEFAULT_LR", "FinetuneSummary", "finetune", "fraction_indices", "select_strategy",
+__all__ = ["STRATEGIES", "DEFAULT_LR", "L2SP_ALPHA", "FinetuneSummary", "finetune", "fraction_indices", "select_strategy",
            "finetune_auto", "AutoResult", "block_errors"]
 
 log = logging.getLogger(__name__)
 
-STRATEGIES = ("full", "heads", "adapter", "film", "film+heads", "warm")
-DEFAULT_LR = {"full": 1e-4, "heads": 1e-3, "adapter": 1e-2, "film": 1e-2, "film+heads": 3e-3, "warm": 1e-3}
+STRATEGIES = ("full", "heads", "adapter", "film", "film+heads", "warm", "l2sp")
+DEFAULT_LR = {"full": 1e-4, "heads": 1e-3, "adapter": 1e-2, "film": 1e-2, "film+heads": 3e-3, "warm": 1e-3,
+              "l2sp": 1e-3}
+#: default L2-SP strength (Li et al., ICML 2018: alpha = 0.1 for the pre-trained weights)
+L2SP_ALPHA = 0.1
 
 
 class FinetuneSummary(NamedTuple):
@@ -186,7 +196,7 @@ def finetune(estimator: Any, X: np.ndarray, Y: np.ndarray, *, strategy: str = "a
              epochs: int = 30, lr: float | None = None, batch_size: int = 256, patience: int = 8,
              seed: int = 0, X_val: np.ndarray | None = None, Y_val: np.ndarray | None = None,
              min_steps: int = 0, progress=None, checkpoint_dir: Any = None,
-             resume: bool = False) -> tuple[Any, FinetuneSummary]:
+             resume: bool = False, l2sp_alpha: float = L2SP_ALPHA) -> tuple[Any, FinetuneSummary]:
     """Adapt a fitted torch estimator to new data; the input estimator is not modified.
 
     Parameters
@@ -208,6 +218,7 @@ def finetune(estimator: Any, X: np.ndarray, Y: np.ndarray, *, strategy: str = "a
         checkpoint after every epoch; ``resume`` continues from it (it must come from the same
         pre-trained weights, data and settings) and ends with the weights of an
         uninterrupted run
+    l2sp_alpha : ``l2sp`` only: the strength of the pull towards the pre-trained weights
 
     Returns
     -------
@@ -254,7 +265,7 @@ def finetune(estimator: Any, X: np.ndarray, Y: np.ndarray, *, strategy: str = "a
         w = np.ones(spec.dim, np.float32)
     net = est.net_
     for p in net.parameters():
-        p.requires_grad_(strategy in ("full", "warm"))
+        p.requires_grad_(strategy in ("full", "warm", "l2sp"))
     if strategy in ("heads", "film+heads"):
         for p in net.head.parameters():
             p.requires_grad_(True)
@@ -270,7 +281,17 @@ def finetune(estimator: Any, X: np.ndarray, Y: np.ndarray, *, strategy: str = "a
     Yn = torch.from_numpy(est._normalise_y(Y).astype(np.float32))
     fp = _fingerprint(estimator, X, Y, None if val is None else X_val, None if val is None else Y_val,
                       strategy=strategy, lr=lr, epochs=int(epochs), batch_size=int(batch_size),
-                      patience=int(patience), seed=int(seed)) if checkpoint_dir is not None else ""
+                      patience=int(patience), seed=int(seed),
+                      **({"l2sp_alpha": float(l2sp_alpha)} if strategy == "l2sp" else {})
+                      ) if checkpoint_dir is not None else ""
+    hooks = []
+    if strategy == "l2sp":
+        if not float(l2sp_alpha) >= 0.0:
+            raise ConfigError(f"l2sp_alpha must be >= 0, got {l2sp_alpha}")
+        a = float(l2sp_alpha)
+        for p in net.parameters():
+            p0 = p.detach().clone()
+            hooks.append(p.register_hook(lambda g, p=p, p0=p0: g + a * (p.detach() - p0)))
     threads = getattr(est, "num_threads", None)
     old = torch.get_num_threads()
     if threads:
@@ -281,6 +302,8 @@ def finetune(estimator: Any, X: np.ndarray, Y: np.ndarray, *, strategy: str = "a
                         seed=int(seed), progress=progress, checkpoint_dir=checkpoint_dir, resume=resume,
                         fingerprint=fp)
     finally:
+        for h in hooks:
+            h.remove()
         if threads:
             torch.set_num_threads(old)
     for p in net.parameters():
@@ -290,6 +313,8 @@ def finetune(estimator: Any, X: np.ndarray, Y: np.ndarray, *, strategy: str = "a
                           "n_train": int(X.shape[0]), "n_val": int(0 if val is None else val[0].shape[0]),
                           "n_trainable": n_trainable, "seed": int(seed), "history": res.history,
                           "pretrained": {k: info.get(k) for k in ("seed", "n_train", "epochs", "best_epoch")}}
+    if strategy == "l2sp":
+        ft["l2sp_alpha"] = float(l2sp_alpha)
     if strategy in ("film", "film+heads"):
         _fold_film(net, module, kind)
         ft["hidden_scale"] = np.exp(module.h_log_scale.detach().double().numpy()).tolist()
@@ -360,7 +385,7 @@ class AutoResult(NamedTuple):
 
 
 def finetune_auto(estimator: Any, X: np.ndarray, Y: np.ndarray, *, X_val: np.ndarray, Y_val: np.ndarray,
-                  strategies: tuple[str, ...] = ("adapter", "film", "heads", "film+heads", "full", "warm"),
+                  strategies: tuple[str, ...] = ("adapter", "film", "heads", "film+heads", "full", "warm", "l2sp"),
                   include_none: bool = True,
                   z: float = 1.0, **kw: Any) -> AutoResult:
     """Fine-tune with each strategy (early stopping on the real validation split) and keep the

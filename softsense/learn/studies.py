@@ -60,7 +60,11 @@ __all__ = [
     "reality_quantiles",
     "simulated_rest_counts",
     "calibrate_capture",
+    "CALIBRATED_UNIT",
     "randomized_transfer_data",
+    "sequential_fraction_indices",
+    "peak_marker_rise",
+    "match_peak_drive",
     "write_study",
 ]
 
@@ -369,11 +373,54 @@ def _spread_cells(ens: Any, r_ds: Dataset, result: EvaluationResult) -> dict[str
             c.decile_ratio}
 
 
+def _pooled_real(tr: Any, va: Any) -> Any:
+    """The real train and validation frames pooled, episodes in name order (frames in time
+    order within each): the recording a lab would cut a fraction from."""
+    x = np.concatenate([tr.x, va.x]) if va.x.shape[0] else tr.x
+    y = np.concatenate([tr.y, va.y]) if va.x.shape[0] else tr.y
+    t = np.concatenate([tr.t, va.t]) if va.x.shape[0] else tr.t
+    ep = np.concatenate([tr.episode, va.episode]) if va.x.shape[0] else tr.episode
+    order = np.lexsort((t, ep))
+    return type(tr)(x[order], y[order], t[order], None, ep[order])
+
+
+def sequential_fraction_indices(episode: np.ndarray, fraction: float, *, val_tail: float = 0.2,
+                                gap: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Train and validation indices of the first ``fraction`` of a pooled recording.
+
+    ``episode`` : (N,) episode label per frame, frames grouped by episode in recording order.
+    The first ``round(fraction N)`` frames (at least 2) are taken; each contiguous episode
+    piece of them is split in time: its last ``val_tail`` share is validation, the ``gap``
+    frames before it are dropped (a window's overlap), the rest is training. A piece too
+    short for that (fewer than ``gap + 2`` frames) is all training.
+    Returns ``(train (n_t,) int64, validation (n_v,) int64)`` indices, each in time order.
+    """
+    if not 0.0 < float(fraction) <= 1.0:
+        raise ConfigError(f"fraction must be in (0, 1], got {fraction}")
+    episode = np.asarray(episode)
+    n = min(episode.size, max(2, int(round(float(fraction) * episode.size))))
+    cut = episode[:n]
+    starts = np.flatnonzero(np.r_[True, cut[1:] != cut[:-1]])
+    ends = np.r_[starts[1:], n]
+    tr, va = [], []
+    for a, b in zip(starts, ends):
+        m = b - a
+        k = int(round(float(val_tail) * m))
+        if k < 1 or m - k - int(gap) < 1:
+            tr.append(np.arange(a, b))
+            continue
+        va.append(np.arange(b - k, b))
+        tr.append(np.arange(a, b - k - int(gap)))
+    cat = (lambda xs: np.concatenate(xs).astype(np.int64) if xs else np.zeros(0, np.int64))
+    return cat(tr), cat(va)
+
+
 def study_transfer(sim: Any, real: Any, *, fractions: Sequence[float] = TRANSFER_FRACTIONS,
-                   model_type: str = "fnn", strategies: Sequence[str] = ("adapter", "film", "heads", "film+heads", "full", "warm"),
+                   model_type: str = "fnn", strategies: Sequence[str] = ("adapter", "film", "heads", "film+heads", "full", "warm", "l2sp"),
                    epochs: int | None = 30, finetune_epochs: int = 30, max_train: int | None = 20000,
                    min_steps: int = 300, seed: int = 0, params: Mapping[str, Any] | None = None,
                    real_raw: Any = None, ensemble: int = 0, ensemble_fraction: float = 0.1, auto_z: float = 1.0,
+                   fraction_mode: str = "per-episode", val_tail: float = 0.2,
                    progress: StudyProgress | None = None, num_threads: int | None = None) -> StudyResult:
     """Test error on the "real" robot against the fraction of real training data used.
 
@@ -403,6 +450,17 @@ def study_transfer(sim: Any, real: Any, *, fractions: Sequence[float] = TRANSFER
         the strategy the automatic rule chose for the first model there), with the spread's
         calibration on the real test split (:mod:`softsense.learn.ensemble`)
 
+    fraction_mode : how a fraction of the real data is cut.
+        ``"per-episode"``: a prefix ``fraction`` of each real training episode, and of each
+        validation episode for early stopping and the automatic choice;
+        ``"sequential"`` (issue #12's scenario: "one 16 s real episode as the 10 % set" of
+        4 x 40 s): the real train and validation episodes are pooled in name order and
+        the first ``fraction`` of the pooled recording time is used, as one would record it;
+        of every contiguous piece of it the last ``val_tail`` is the validation part (after a
+        gap of one window, so no validation window overlaps a training frame) and the rest
+        is trained on: the fraction counts all real data used, validation included
+    val_tail : ``"sequential"`` only: the validation share of each piece
+
     Rows: ``method`` = ``pretrained (no adaptation)`` (fraction 0), ``from scratch``,
     ``fine-tuned (<strategy>)``, ``fine-tuned (auto)``; errors on the real test split.
     """
@@ -419,9 +477,27 @@ def study_transfer(sim: Any, real: Any, *, fractions: Sequence[float] = TRANSFER
     rtr, rva = split_arrays(r_ds, "train"), split_arrays(r_ds, "val")
     if rtr.x.shape[0] == 0 or split_arrays(r_ds, "test").x.shape[0] == 0:
         raise ConfigError("the real dataset needs a train and a test split")
+    if fraction_mode not in ("per-episode", "sequential"):
+        raise ConfigError(f"fraction_mode must be 'per-episode' or 'sequential', got {fraction_mode!r}")
+    if fraction_mode == "sequential" and not 0.0 < float(val_tail) < 1.0:
+        raise ConfigError(f"val_tail must be in (0, 1), got {val_tail}")
+    pool = _pooled_real(rtr, rva) if fraction_mode == "sequential" else None
+
+    def real_subset(f):
+        """x, y, xv, yv (None without validation), n frames used (train + validation)."""
+        if pool is not None:
+            it, iv = sequential_fraction_indices(pool.episode, f, val_tail=val_tail, gap=int(ri.window))
+            it = it[thin_indices(it.size, max_train)]
+            return (pool.x[it], pool.y[it], pool.x[iv] if iv.size else None, pool.y[iv] if iv.size else None,
+                    int(it.size + iv.size))
+        idx = fraction_indices(rtr.episode, f)
+        idx = idx[thin_indices(idx.size, max_train)]
+        vidx = fraction_indices(rva.episode, f) if rva.x.shape[0] else np.zeros(0, np.int64)
+        xv, yv = (rva.x[vidx], rva.y[vidx]) if vidx.size else (None, None)
+        return rtr.x[idx], rtr.y[idx], xv, yv, int(idx.size)
     spec = make_spec(ri.target_type, ri.grid if ri.target_type == "bezier" else (0, 0), ri.target_names)
     fr = sorted({float(f) for f in fractions})
-    auto = len(strategies) > 1 and rva.x.shape[0] > 0
+    auto = len(strategies) > 1 and (rva.x.shape[0] > 0 or pool is not None)
     n_ens = int(ensemble) if int(ensemble) >= 2 else 0
     total = 1 + len(fr) * (1 + len(strategies)) + (2 * n_ens - 1 if n_ens else 0)
     done = 0
@@ -453,11 +529,7 @@ def study_transfer(sim: Any, real: Any, *, fractions: Sequence[float] = TRANSFER
         return dict(epochs=ft_epochs, seed=seed, patience=max(8, math.ceil(8 * ft_epochs / int(finetune_epochs))))
 
     for f in fr:
-        idx = fraction_indices(rtr.episode, f)
-        idx = idx[thin_indices(idx.size, max_train)]
-        vidx = fraction_indices(rva.episode, f) if rva.x.shape[0] else np.zeros(0, np.int64)
-        x, y = rtr.x[idx], rtr.y[idx]
-        xv, yv = (rva.x[vidx], rva.y[vidx]) if vidx.size else (None, None)
+        x, y, xv, yv, n_used = real_subset(f)
         _tick(progress, f"from scratch, {f:g} of the real data", done, total)
         p = dict(params or {})
         batches = math.ceil(x.shape[0] / int(p.get("batch_size", 256)))
@@ -466,29 +538,36 @@ def study_transfer(sim: Any, real: Any, *, fractions: Sequence[float] = TRANSFER
         est = _fit_arrays(model_type, x, y, xv, yv, spec, epochs=ep, seed=seed, params=p,
                           num_threads=num_threads)
         done += 1
-        record("from scratch", f, int(idx.size), est, {"method": "scratch", "fraction": f})
+        record("from scratch", f, n_used, est, {"method": "scratch", "fraction": f})
         cands: dict[str, tuple[np.ndarray, int]] = {}
         fitted: dict[str, Any] = {"none": pre.estimator}
-        if auto:
+        auto_f = auto and xv is not None
+        if auto_f:
             cands["none"] = (block_errors(pre.estimator, xv, yv), 0)
         for s in strategies:
             _tick(progress, f"fine-tune ({s}), {f:g} of the real data", done, total)
             ft, summ = finetune(pre.estimator, x, y, strategy=s, X_val=xv, Y_val=yv, **ft_kw(x))
             done += 1
             fitted[s] = ft
-            if auto:
+            if auto_f:
                 cands[s] = (block_errors(ft, xv, yv), summ.n_trainable)
-            record(f"fine-tuned ({s})", f, int(idx.size), ft, {"method": f"finetune-{s}", "fraction": f,
+            record(f"fine-tuned ({s})", f, n_used, ft, {"method": f"finetune-{s}", "fraction": f,
                                                               "finetune_epochs": summ.epochs},
                    extra={"n_trainable": summ.n_trainable})
-        if auto:
+        if auto_f:
             choice = select_strategy(cands, z=auto_z)
             chosen_at[f] = choice
-            record("fine-tuned (auto)", f, int(idx.size), fitted[choice], {"method": "finetune-auto", "fraction": f},
+            record("fine-tuned (auto)", f, n_used, fitted[choice], {"method": "finetune-auto", "fraction": f},
                    extra={"chosen": choice, "n_trainable": cands[choice][1]})
-    notes = [f"pre-trained {model_type} on {pre.info['training']['n_train']} simulated frames; real training "
-             f"split has {rtr.x.shape[0]} frames (fractions are prefixes of each real episode; the real "
-             f"validation split, {rva.x.shape[0]} frames, is cut to the same fraction)"]
+    if pool is None:
+        notes = [f"pre-trained {model_type} on {pre.info['training']['n_train']} simulated frames; real training "
+                 f"split has {rtr.x.shape[0]} frames (fractions are prefixes of each real episode; the real "
+                 f"validation split, {rva.x.shape[0]} frames, is cut to the same fraction)"]
+    else:
+        notes = [f"pre-trained {model_type} on {pre.info['training']['n_train']} simulated frames; the real "
+                 f"train and validation episodes pooled in order, {pool.x.shape[0]} frames; a fraction is the "
+                 f"first part of that recording time, its pieces' last {val_tail:g} (after a one-window gap) the "
+                 f"validation part; n_real_frames counts both"]
     if auto:
         notes.append(f"auto: the strategy (or none) with the fewest trained parameters whose mean validation error "
                      f"(10 time blocks) is within {auto_z:g} standard error of the best")
@@ -505,11 +584,7 @@ def study_transfer(sim: Any, real: Any, *, fractions: Sequence[float] = TRANSFER
         r0 = record(f"ensemble x{n_ens}, no adaptation", 0.0, 0, ens, {"method": "ensemble-zero-shot"})
         rows[-1].update(_spread_cells(ens, r_ds, r0))
         fe = float(ensemble_fraction)
-        idx = fraction_indices(rtr.episode, fe)
-        idx = idx[thin_indices(idx.size, max_train)]
-        vidx = fraction_indices(rva.episode, fe) if rva.x.shape[0] else np.zeros(0, np.int64)
-        x, y = rtr.x[idx], rtr.y[idx]
-        xv, yv = (rva.x[vidx], rva.y[vidx]) if vidx.size else (None, None)
+        x, y, xv, yv, n_used = real_subset(fe)
         strat = chosen_at.get(fe) or (strategies[0] if strategies else "adapter")
         if strat != "none":
             fts = []
@@ -518,7 +593,7 @@ def study_transfer(sim: Any, real: Any, *, fractions: Sequence[float] = TRANSFER
                 fts.append(finetune(m, x, y, strategy=strat, X_val=xv, Y_val=yv, **ft_kw(x))[0])
                 done += 1
             ens = Ensemble(fts)
-        r1 = record(f"ensemble x{n_ens}, fine-tuned ({strat})", fe, int(idx.size), ens,
+        r1 = record(f"ensemble x{n_ens}, fine-tuned ({strat})", fe, n_used, ens,
                     {"method": "ensemble-finetune", "fraction": fe})
         rows[-1].update(_spread_cells(ens, r_ds, r1))
         notes.append("ensemble spread: RMS over outputs of the members' std (output-normalised); spearman = rank "
@@ -529,12 +604,13 @@ def study_transfer(sim: Any, real: Any, *, fractions: Sequence[float] = TRANSFER
     config = {"sim": s_ds.path, "real": r_ds.path, "fractions": fr, "model_type": model_type,
               "strategies": list(strategies), "epochs": epochs, "finetune_epochs": finetune_epochs,
               "max_train": max_train, "min_steps": min_steps, "seed": seed, "params": dict(params or {}),
-              "ensemble": n_ens, "ensemble_fraction": ensemble_fraction, "auto_z": auto_z}
+              "ensemble": n_ens, "ensemble_fraction": ensemble_fraction, "auto_z": auto_z,
+              "fraction_mode": fraction_mode, "val_tail": val_tail}
     return StudyResult("transfer", _cols(rows, ["method", "fraction", "n_real_frames"]), rows, results, config, notes)
 
 
 def study_transfer_width(sims: Mapping[str, Any], real: Any, *, fraction: float = 0.1, model_type: str = "fnn",
-                         strategies: Sequence[str] = ("adapter", "film", "heads", "film+heads", "full", "warm"), epochs: int | None = 30,
+                         strategies: Sequence[str] = ("adapter", "film", "heads", "film+heads", "full", "warm", "l2sp"), epochs: int | None = 30,
                          finetune_epochs: int = 30, max_train: int | None = 20000, min_steps: int = 300,
                          seed: int = 0, params: Mapping[str, Any] | None = None, auto_z: float = 1.0,
                          progress: StudyProgress | None = None, num_threads: int | None = None) -> StudyResult:
@@ -634,6 +710,8 @@ def simulated_transfer_datasets(robot: str = "joint", *, episodes: int = 4, dura
 #: centre the randomised pre-training is centred on
 REALITY_QUANTILE = 0.1
 REALITY_SEED = 20261217
+#: unit of rest-calibrated LDR channels (:func:`calibrate_capture`)
+CALIBRATED_UNIT = "counts (rest-calibrated)"
 
 
 class TransferData(NamedTuple):
@@ -676,35 +754,98 @@ def simulated_rest_counts(config: Mapping[str, Any], *, duration_s: float = 3.0,
     return np.asarray(tr.counts[:n], dtype=np.float64)
 
 
+def peak_marker_rise(config: Mapping[str, Any], pressure_pa: float, *, chambers: Sequence[int] = (0,),
+                     steps: int = 10) -> float:
+    """Highest rise (m) of any robot marker above its rest height with ``chambers`` held at
+    ``pressure_pa`` (Pa, the others at 0), reached in ``steps`` warm-started static solves:
+    what a lab reads off the Vicon when it inflates one module of a new build to its maximum."""
+    from softsense.robots import robot_from_config
+
+    rb = robot_from_config(config)
+    sim = rb.make_sim()
+    p = np.zeros(rb.n_chambers)
+    sim.step(p, 0.0, np.zeros(3), np.zeros(3))
+    z0 = np.asarray(sim.markers())[:, 2].copy()
+    for a in np.linspace(1.0 / steps, 1.0, int(steps)):
+        p[list(chambers)] = a * float(pressure_pa)
+        sim.step(p, 0.0, np.zeros(3), np.zeros(3))
+    return float(np.max(np.asarray(sim.markers())[:, 2] - z0))
+
+
+def match_peak_drive(config: Mapping[str, Any], target_m: float, *, start_kpa: float | None = None,
+                     tol_m: float = 0.2e-3, max_iter: int = 6) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The build ``config`` with ``robot.actuation.pressure_max_kPa`` set so that one module at
+    that pressure lifts the markers by ``target_m`` (:func:`peak_marker_rise`): a second build
+    driven to the first one's deflections, not to its pressures (the operator raises the
+    maximum pressure until the peak height is the rig's). Secant iterations on log pressure vs
+    log rise from ``start_kpa`` (default: the config's maximum), to ``tol_m``.
+    Returns (new merged config, record {pressure_max_kPa, rise_mm, target_mm, iterations})."""
+    from softsense.robots import load_robot, robot_from_config
+
+    def with_p(kpa):
+        return dict(load_robot(robot_from_config(config), {"robot": {"actuation": {"pressure_max_kPa": kpa}}}).config)
+
+    p0 = float(start_kpa if start_kpa is not None else config["robot"]["actuation"]["pressure_max_kPa"])
+    pts = [(p0, peak_marker_rise(config, p0 * 1e3))]
+    p1 = p0 * (target_m / pts[0][1]) ** 2.0  # a membrane's rise grows about as p^(1/2) here (measured)
+    it = 1
+    while abs(pts[-1][1] - target_m) > tol_m and it < max_iter:
+        pts.append((p1, peak_marker_rise(config, p1 * 1e3)))
+        it += 1
+        (pa, ra), (pb, rb_) = pts[-2], pts[-1]
+        if abs(pts[-1][1] - target_m) <= tol_m:
+            break
+        slope = (math.log(rb_) - math.log(ra)) / (math.log(pb) - math.log(pa)) if pb != pa and rb_ != ra else 0.5
+        slope = min(max(slope, 0.1), 2.0)
+        p1 = pb * math.exp((math.log(target_m) - math.log(rb_)) / slope)
+    best = min(pts, key=lambda pr: abs(pr[1] - target_m))
+    return with_p(best[0]), {"pressure_max_kPa": best[0], "rise_mm": best[1] * 1e3, "target_mm": target_m * 1e3,
+                             "iterations": it}
+
+
 def calibrate_capture(capture: Any, calibration: Any) -> Any:
-    """A capture with its LDR channels (the calibration's channels) calibrated."""
+    """A capture with its LDR channels (the calibration's channels) calibrated. Their unit
+    becomes ``CALIBRATED_UNIT``: the values are counts of the reference build's scale, no
+    longer integer ADC readings (the ingestion check of :mod:`softsense.capture.validate`
+    then asks only for finite values)."""
     from dataclasses import replace
 
     a = capture.analogs
     idx = [a.channels.index(c) for c in calibration.channels]
     s = a.samples.copy()
     s[:, idx] = calibration.transform(s[:, idx])
-    return replace(capture, analogs=replace(a, samples=s))
+    units = list(a.units)
+    for i in idx:
+        units[i] = CALIBRATED_UNIT
+    return replace(capture, analogs=replace(a, samples=s, units=tuple(units)))
 
 
 def randomized_transfer_data(robot: str = "joint", *, episodes: int = 12, duration_s: float = 20.0,
-                             seed: int = 0, width: float | None = 1.0, real_episodes: int = 4,
+                             seed: int = 0, width: float | None = 1.0, test_episodes: int = 1,
+                             real_episodes: int = 4,
                              real_duration_s: float = 20.0, test_duration_s: float = 30.0,
                              calibrated: bool = True, with_sim: bool = True, with_real: bool = True,
                              rest_s: float = 3.0, window: int = 10, grid: Sequence[int] = (5, 5),
-                             ranges: str | Path | None = None, progress: Callable[[str], None] | None = None
-                             ) -> TransferData:
+                             ranges: str | Path | None = None, match_drive: bool | None = None,
+                             progress: Callable[[str], None] | None = None) -> TransferData:
     """Simulated pre-training data over randomised builds and a "real" build near the range edges.
 
     sim : ``episodes`` train episodes (seed ``seed``), each a build drawn from the robot's
     ranges (:mod:`softsense.synth.randomize`, half-widths times ``width``; ``None`` = the
-    nominal build only), plus one test episode; when ``calibrated`` every episode's LDR
+    nominal build only), plus ``test_episodes`` test episodes (each its own randomised build;
+    the held-out randomised test of the pre-trained model); when ``calibrated`` every episode's LDR
     counts are rest-calibrated (:class:`softsense.learn.calibration.LogRCalibration`) from a
     ``rest_s`` rest recording of its own build to the nominal build's rest level, so the net
     learns on the representation it will see on a new build.
     real : the reality (:func:`reality_quantiles` of the same ranges at width 1), seed
     ``seed + 1000``: ``real_episodes`` train episodes of ``real_duration_s`` and one test
     episode of ``test_duration_s``; calibrated from one rest recording of that build.
+    match_drive : drive the reality to the nominal build's deflections rather than its
+    pressures (:func:`match_peak_drive`: its maximum pressure set so that one module at it
+    lifts the markers as high as the nominal build's does at its maximum), and every randomised
+    simulated build the same way (the file's ``[follow]`` scaling is the first guess); default:
+    when the ranges couple the actuation to the body (a ``[follow]`` table, the membrane). The
+    records are in ``reality["drive"]`` and each capture's ``metadata["randomization"]["drive"]``.
     """
     from softsense.learn.calibration import LogRCalibration
     from softsense.robots import load_robot
@@ -729,13 +870,17 @@ def randomized_transfer_data(robot: str = "joint", *, episodes: int = 12, durati
 
     sim = real = real_raw = None
     real_rest = reality = None
+    match = bool(match_drive or (match_drive is None and rnd1.follow))
+    target = peak_marker_rise(base, float(base["robot"]["actuation"]["pressure_max_kPa"]) * 1e3) if match else 0.0
     if with_sim:
         rnd = None if width is None else (rnd1 if width == 1.0 else rnd1.widened(float(width)))
         caps, test = [], []
-        for k in range(int(episodes) + 1):
+        for k in range(int(episodes) + max(1, int(test_episodes))):
             seq = "train" if k < episodes else "test"
-            e = k if k < episodes else 0
+            e = k if k < episodes else k - int(episodes)
             cfg, rec = (base, None) if rnd is None else episode_config(base, rnd, seed, e, seq)
+            if match and rec is not None:
+                cfg, rec["drive"] = match_peak_drive(cfg, target)
             say(f"sim {seq} episode {e} (width {width})")
             cap = simulate_episode(robot, duration_s=duration_s, seed=seed, episode=e, sequence=seq,
                                    config=cfg).capture
@@ -749,6 +894,9 @@ def randomized_transfer_data(robot: str = "joint", *, episodes: int = 12, durati
     if with_real:
         q = reality_quantiles(len(rnd1.ranges))
         cfg, reality = episode_config(base, rnd1, seed + 1000, 0, "train", quantiles=q)
+        if match:
+            say(f"matching the reality's drive to a peak marker rise of {target * 1e3:.2f} mm")
+            cfg, reality["drive"] = match_peak_drive(cfg, target)
         cal, real_rest = cal_for(cfg, seed + 4242)
         caps, test = [], []
         for k in range(int(real_episodes) + 1):

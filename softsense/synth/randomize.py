@@ -17,6 +17,14 @@ are paths of the merged robot config (``robot.mechanics.cable_length_mm``,
     :meth:`Randomization.widened`) is clipped to them (a jitter amplitude cannot be negative,
     nor so large that a sensor sinks into its mount).
 
+An optional ``[follow]`` table couples a config value to drawn factors instead of drawing it:
+``"robot.actuation.pressure_max_kPa" = ["robot.material.c10_kPa", "robot.sheet.lid_thickness_mm"]``
+multiplies the value at the key by the product of the factors drawn for the listed
+``scale`` ranges (e.g. a second build of a membrane is driven to the same deflections, not to
+the same pressures: the pressure at a given stretch of a thin hyperelastic sheet is
+proportional to modulus x thickness). A followed key must be a number and every listed key a
+``scale`` range of the same file.
+
 The value at a path may be a number, a list of numbers (``scale`` only: every element is
 scaled) or a sensor-parameter table ``{nominal, range}``: then the nominal is set (``low/high``)
 or scaled (``scale``) and its per-unit ``range`` moved with it (shifted by the same amount, or
@@ -113,12 +121,15 @@ class Randomization:
     ranges: tuple[ParamRange, ...]
     source: str = ""
     width: float = 1.0
+    #: ((followed key, (keys of scale ranges whose drawn factors multiply it)), ...)
+    follow: tuple[tuple[str, tuple[str, ...]], ...] = ()
 
     def widened(self, factor: float) -> "Randomization":
         """Every range's half-width times ``factor`` (the range-width study)."""
         if not factor > 0:
             raise ConfigError(f"a randomisation width factor must be positive, got {factor}")
-        return Randomization(tuple(r.widened(factor) for r in self.ranges), self.source, self.width * factor)
+        return Randomization(tuple(r.widened(factor) for r in self.ranges), self.source, self.width * factor,
+                             self.follow)
 
     def draw_quantiles(self, seed: int, episode: int, sequence: str = "train") -> np.ndarray:
         """(P,) float64 quantiles in [0, 1), one per range, of episode ``episode`` of a run."""
@@ -143,12 +154,21 @@ class Randomization:
             new = _apply_one(cur, r, d, self.source)
             _set(tree, r.key, new)
             drawn[r.key] = {"u": float(u), "drawn": int(d) if r.integer else d, "value": copy.deepcopy(new)}
+        for key, srcs in self.follow:
+            cur = _get(config, key, self.source)
+            if isinstance(cur, bool) or not isinstance(cur, (int, float)):
+                raise ConfigError(f"{self.source}: [follow] {key!r} must be a number, got {cur!r}")
+            f = float(np.prod([float(drawn[k]["drawn"]) for k in srcs]))
+            _set(tree, key, float(cur) * f)
+            drawn[key] = {"follows": list(srcs), "drawn": f, "value": float(cur) * f}
         return tree, drawn
 
     def record(self, drawn: Mapping[str, Any] | None = None, **extra: Any) -> dict[str, Any]:
         """What a capture's ``metadata["randomization"]`` holds: source, width, ranges, draw."""
         out: dict[str, Any] = {"source": self.source, "width": self.width,
                                "ranges": [r.to_dict() for r in self.ranges]}
+        if self.follow:
+            out["follow"] = {k: list(v) for k, v in self.follow}
         if drawn is not None:
             out["drawn"] = dict(drawn)
         out.update(extra)
@@ -241,6 +261,25 @@ def _parse_entry(key: str, spec: Any, where: str) -> ParamRange:
     return ParamRange(key, "abs", float(lo), float(hi), integer, bounds)
 
 
+def _parse_follow(table: Any, ranges: Sequence[ParamRange], where: str) -> tuple[tuple[str, tuple[str, ...]], ...]:
+    if table is None:
+        return ()
+    if not isinstance(table, Mapping):
+        raise ConfigError(f"{where}: [follow] must be a table of key = [scale range keys]")
+    modes = {r.key: r.mode for r in ranges}
+    out = []
+    for key, srcs in table.items():
+        if key in modes:
+            raise ConfigError(f"{where}: [follow] {key!r} is also a randomised range")
+        if not (isinstance(srcs, list) and srcs and all(isinstance(k, str) for k in srcs)):
+            raise ConfigError(f"{where}: [follow] {key!r} must be a non-empty list of range keys, got {srcs!r}")
+        for k in srcs:
+            if modes.get(k) != "scale":
+                raise ConfigError(f"{where}: [follow] {key!r}: {k!r} is not a {{scale = [lo, hi]}} range of this file")
+        out.append((str(key), tuple(srcs)))
+    return tuple(out)
+
+
 def load_randomization(robot: Any, path: str | Path | None = None, *, width: float = 1.0) -> Randomization:
     """The ranges of a robot: ``path`` (a TOML file with a ``[randomize]`` table) or, by
     default, ``assets/randomize/<robot stem>.toml``. Every key is checked against the robot's
@@ -260,7 +299,8 @@ def load_randomization(robot: Any, path: str | Path | None = None, *, width: flo
     table = data.get("randomize")
     if not isinstance(table, Mapping) or not table:
         raise ConfigError(f"{p}: needs a non-empty [randomize] table")
-    rnd = Randomization(tuple(_parse_entry(str(k), v, str(p)) for k, v in table.items()), str(p))
+    ranges = tuple(_parse_entry(str(k), v, str(p)) for k, v in table.items())
+    rnd = Randomization(ranges, str(p), follow=_parse_follow(data.get("follow"), ranges, str(p)))
     if width != 1.0:
         rnd = rnd.widened(width)
     # every key resolves and the centre and the corners of the box are valid builds, before any work

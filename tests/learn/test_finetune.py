@@ -187,3 +187,30 @@ def test_film_heads_and_warm(pretrained):
     wm, sw = finetune(pretrained, xft, yft, strategy="warm", epochs=10, seed=0)
     assert sw.lr == 1e-3 and sw.n_trainable == sum(p.numel() for p in pretrained.net_.parameters())
     assert rmse(wm, xr, yr) < rmse(pretrained, xr, yr)
+
+
+def test_l2sp_pulls_towards_the_pretrained_weights(pretrained):
+    """L2-SP: alpha = 0 is the warm start exactly; a large alpha keeps every weight near w0;
+    the moderate default still improves on the shifted domain."""
+    xr, yr = domain(1000, 93, real=True)
+    xft, yft = domain(300, 94, real=True)
+
+    def dist(est):
+        return float(sum(((a.detach() - b.detach()) ** 2).sum()
+                         for a, b in zip(est.net_.parameters(), pretrained.net_.parameters())))
+
+    w0, _ = finetune(pretrained, xft, yft, strategy="warm", epochs=8, seed=0)
+    a0, s0 = finetune(pretrained, xft, yft, strategy="l2sp", epochs=8, seed=0, l2sp_alpha=0.0)
+    for p, q in zip(w0.net_.parameters(), a0.net_.parameters()):
+        torch.testing.assert_close(p, q)
+    big, _ = finetune(pretrained, xft, yft, strategy="l2sp", epochs=8, seed=0, l2sp_alpha=100.0)
+    assert dist(big) < 0.1 * dist(a0)
+    d, sd = finetune(pretrained, xft, yft, strategy="l2sp", epochs=8, seed=0)
+    assert sd.n_trainable == s0.n_trainable and d.training_info_["finetune"]["l2sp_alpha"] == 0.1
+    assert rmse(d, xr, yr) < rmse(pretrained, xr, yr)
+    # the penalty's hooks are removed: a warm fine-tune after an l2sp one is the plain warm start
+    w1, _ = finetune(pretrained, xft, yft, strategy="warm", epochs=8, seed=0)
+    for p, q in zip(w0.net_.parameters(), w1.net_.parameters()):
+        torch.testing.assert_close(p, q)
+    with pytest.raises(ConfigError):
+        finetune(pretrained, xft, yft, strategy="l2sp", epochs=1, l2sp_alpha=-1.0)

@@ -164,3 +164,51 @@ def test_transfer_study_auto_rows_and_width_study(tmp_path):
         ("1", "pretrained (no adaptation)"), ("1", "fine-tuned (auto)"), ("-", "from scratch")]
     write_study(wd, tmp_path / "w")
     assert (tmp_path / "w" / "transfer-width.png").is_file()
+
+
+def test_sequential_fractions_cut_the_recording_in_order():
+    from softsense.learn.studies import sequential_fraction_indices
+
+    ep = np.repeat(np.array(["a", "b", "c", "d"]), 400)  # 4 x 400 frames, as 4 x 40 s at 10 Hz
+    tr, va = sequential_fraction_indices(ep, 0.1, val_tail=0.2, gap=10)
+    # 10 % = the first 160 frames, all of episode a: 32 validation frames at its end, a gap of 10
+    assert set(ep[np.r_[tr, va]]) == {"a"}
+    np.testing.assert_array_equal(va, np.arange(128, 160))
+    np.testing.assert_array_equal(tr, np.arange(0, 118))
+    tr, va = sequential_fraction_indices(ep, 1.0, val_tail=0.2, gap=10)
+    assert tr.size + va.size + 4 * 10 == ep.size and va.size == 4 * 80
+    assert not np.intersect1d(tr, va).size
+    for lab in "abcd":  # every episode's validation frames are its last ones
+        idx = np.flatnonzero(ep == lab)
+        assert va[np.isin(va, idx)].min() > tr[np.isin(tr, idx)].max() + 10
+    tr, va = sequential_fraction_indices(ep, 0.3, val_tail=0.2)  # 480 frames: a whole, 80 of b
+    assert tr.size + va.size == 480 and set(ep[va]) == {"a", "b"}
+    with pytest.raises(ConfigError):
+        sequential_fraction_indices(ep, 0.0)
+
+
+def test_transfer_study_sequential_mode(tmp_path):
+    import torch
+
+    from softsense.capture.dataset import Dataset
+    from softsense.learn.data import build_dataset
+    from softsense.learn.studies import study_transfer
+    from test_data_fakes import fake_capture
+
+    torch.set_num_threads(1)
+
+    def ds(n, **kw):
+        caps = [fake_capture("joint", duration_s=2.0, seed=s, phase=0.7 * s, **kw) for s in range(n)]
+        test = [fake_capture("joint", duration_s=2.0, seed=50, phase=0.35, sequence="test", **kw)]
+        info, eps, _ = build_dataset(caps + test, robot="joint", val_fraction=0.34, seed=0)
+        return Dataset(info, tuple(eps), "<fake>")
+
+    sim, real = ds(3), ds(3, gain=np.random.default_rng(7).uniform(0.7, 1.3, size=12))
+    p = dict(lr=3e-3, batch_size=64, patience=5)
+    st = study_transfer(sim, real, fractions=(0.25, 1.0), strategies=("adapter", "l2sp"), epochs=3,
+                        finetune_epochs=2, min_steps=5, params=p, fraction_mode="sequential")
+    rows = {(r["method"], r["fraction"]): r for r in st.rows}
+    assert ("fine-tuned (auto)", 0.25) in rows and ("fine-tuned (l2sp)", 1.0) in rows
+    assert rows[("from scratch", 0.25)]["n_real_frames"] < rows[("from scratch", 1.0)]["n_real_frames"]
+    with pytest.raises(ConfigError):
+        study_transfer(sim, real, fractions=(0.5,), fraction_mode="random")

@@ -136,3 +136,23 @@ def test_simulate_randomize_records_draws_whatever_the_workers(tmp_path):
         assert len(summary["randomization"]["ranges"]) == len(rec[0]["ranges"])
     assert drawn[0] == drawn[1]
     assert drawn[0][0] != drawn[0][1]
+
+
+def test_follow_scales_a_key_by_the_drawn_factors(tmp_path):
+    rb = load_robot("membrane")
+    rnd = load_randomization(rb)
+    assert rnd.follow and rnd.widened(2.0).follow == rnd.follow
+    key, srcs = rnd.follow[0]
+    q = np.random.default_rng(0).random(len(rnd.ranges))
+    tree, drawn = rnd.overrides(rb.config, q)
+    f = math.prod(drawn[k]["drawn"] for k in srcs)
+    assert math.isclose(_get(tree, key), _get(rb.config, key) * f)
+    assert drawn[key]["follows"] == list(srcs) and "follow" in rnd.record(drawn)
+    base = (tmp_path / "r.toml")
+    for bad in ('"robot.actuation.pressure_max_kPa" = ["robot.sheet.prestretch"]',  # not a scale range
+                '"robot.actuation.pressure_max_kPa" = []',
+                '"robot.material.c10_kPa" = ["robot.material.c10_kPa"]'):  # also drawn
+        base.write_text('[randomize]\n"robot.material.c10_kPa" = { scale = [0.6, 1.6] }\n'
+                        '"robot.sheet.prestretch" = { low = 1.0, high = 1.05 }\n[follow]\n' + bad + "\n")
+        with pytest.raises(ConfigError):
+            load_randomization(rb, base)
