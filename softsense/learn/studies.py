@@ -421,6 +421,7 @@ def study_transfer(sim: Any, real: Any, *, fractions: Sequence[float] = TRANSFER
                    min_steps: int = 300, seed: int = 0, params: Mapping[str, Any] | None = None,
                    real_raw: Any = None, ensemble: int = 0, ensemble_fraction: float = 0.1, auto_z: float = 1.0,
                    fraction_mode: str = "per-episode", val_tail: float = 0.2,
+                   pretrained: TrainedModel | None = None, scratch_params: Mapping[str, Any] | None = None,
                    progress: StudyProgress | None = None, num_threads: int | None = None) -> StudyResult:
     """Test error on the "real" robot against the fraction of real training data used.
 
@@ -460,6 +461,10 @@ def study_transfer(sim: Any, real: Any, *, fractions: Sequence[float] = TRANSFER
         gap of one window, so no validation window overlaps a training frame) and the rest
         is trained on: the fraction counts all real data used, validation included
     val_tail : ``"sequential"`` only: the validation share of each piece
+    pretrained : an already pre-trained model on ``sim`` (:func:`fit_on_dataset`'s result) to
+        use instead of training one (``epochs``, ``params`` then apply to the scratch models)
+    scratch_params : hyper-parameters of the from-scratch models (default ``params``): e.g. a
+        wider pre-trained net against the paper's FNN trained from scratch
 
     Rows: ``method`` = ``pretrained (no adaptation)`` (fraction 0), ``from scratch``,
     ``fine-tuned (<strategy>)``, ``fine-tuned (auto)``; errors on the real test split.
@@ -502,8 +507,8 @@ def study_transfer(sim: Any, real: Any, *, fractions: Sequence[float] = TRANSFER
     total = 1 + len(fr) * (1 + len(strategies)) + (2 * n_ens - 1 if n_ens else 0)
     done = 0
     _tick(progress, "pre-training on simulation", done, total)
-    pre = fit_on_dataset(s_ds, model_type, epochs=epochs, seed=seed, max_train=max_train, params=params,
-                         num_threads=num_threads)
+    pre = pretrained if pretrained is not None else fit_on_dataset(
+        s_ds, model_type, epochs=epochs, seed=seed, max_train=max_train, params=params, num_threads=num_threads)
     done += 1
     base_info = dict(pre.info)
     rows, results = [], []
@@ -531,7 +536,7 @@ def study_transfer(sim: Any, real: Any, *, fractions: Sequence[float] = TRANSFER
     for f in fr:
         x, y, xv, yv, n_used = real_subset(f)
         _tick(progress, f"from scratch, {f:g} of the real data", done, total)
-        p = dict(params or {})
+        p = dict(params if scratch_params is None else scratch_params or {})
         batches = math.ceil(x.shape[0] / int(p.get("batch_size", 256)))
         ep = max(int(epochs or 60), math.ceil(min_steps / batches))
         p["patience"] = max(int(p.get("patience", 8)), math.ceil(8 * ep / int(epochs or 60)))
@@ -605,7 +610,9 @@ def study_transfer(sim: Any, real: Any, *, fractions: Sequence[float] = TRANSFER
               "strategies": list(strategies), "epochs": epochs, "finetune_epochs": finetune_epochs,
               "max_train": max_train, "min_steps": min_steps, "seed": seed, "params": dict(params or {}),
               "ensemble": n_ens, "ensemble_fraction": ensemble_fraction, "auto_z": auto_z,
-              "fraction_mode": fraction_mode, "val_tail": val_tail}
+              "fraction_mode": fraction_mode, "val_tail": val_tail,
+              "scratch_params": dict(params if scratch_params is None else scratch_params or {}),
+              "pretrained_given": pretrained is not None}
     return StudyResult("transfer", _cols(rows, ["method", "fraction", "n_real_frames"]), rows, results, config, notes)
 
 

@@ -205,8 +205,13 @@ def test_transfer_study_sequential_mode(tmp_path):
 
     sim, real = ds(3), ds(3, gain=np.random.default_rng(7).uniform(0.7, 1.3, size=12))
     p = dict(lr=3e-3, batch_size=64, patience=5)
+    from softsense.learn.studies import fit_on_dataset
+
+    pre = fit_on_dataset(sim, "fnn", epochs=3, params=dict(p, hidden=20), num_threads=1)
     st = study_transfer(sim, real, fractions=(0.25, 1.0), strategies=("adapter", "l2sp"), epochs=3,
-                        finetune_epochs=2, min_steps=5, params=p, fraction_mode="sequential")
+                        finetune_epochs=2, min_steps=5, params=p, fraction_mode="sequential", pretrained=pre,
+                        scratch_params=dict(p, hidden=30))
+    assert st.config["pretrained_given"] and st.config["scratch_params"]["hidden"] == 30
     rows = {(r["method"], r["fraction"]): r for r in st.rows}
     assert ("fine-tuned (auto)", 0.25) in rows and ("fine-tuned (l2sp)", 1.0) in rows
     assert rows[("from scratch", 0.25)]["n_real_frames"] < rows[("from scratch", 1.0)]["n_real_frames"]
