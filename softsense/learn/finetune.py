@@ -66,7 +66,8 @@ import numpy as np
 
 from softsense.errors import ConfigError, LayoutMismatchError
 
-__all__ = ["STRATEGIES", "DEFAULT_LR", "L2SP_ALPHA", "FinetuneSummary", "finetune", "fraction_indices", "select_strategy",
+__all__ = ["STRATEGIES", "DEFAULT_LR", "L2SP_ALPHA",
+           "FinetuneSummary", "finetune", "fraction_indices", "select_strategy",
            "finetune_auto", "AutoResult", "block_errors"]
 
 log = logging.getLogger(__name__)

@@ -52,6 +52,7 @@ __all__ = [
     "study_transfer",
     "study_transfer_width",
     "TRANSFER_FRACTIONS",
+    "TRANSFER_STRATEGIES",
     "simulated_transfer_datasets",
     "reality_gap",
     "REALITY_QUANTILE",
@@ -355,6 +356,8 @@ def study_grid(source: Sequence[Any], *, grids: Sequence[Sequence[int] | str] = 
 
 
 TRANSFER_FRACTIONS = (0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0)
+#: the fine-tuning strategies the transfer studies compare (softsense.learn.finetune)
+TRANSFER_STRATEGIES = ("adapter", "film", "heads", "film+heads", "full", "warm", "l2sp")
 
 
 def _spread_cells(ens: Any, r_ds: Dataset, result: EvaluationResult) -> dict[str, Any]:
@@ -416,7 +419,7 @@ def sequential_fraction_indices(episode: np.ndarray, fraction: float, *, val_tai
 
 
 def study_transfer(sim: Any, real: Any, *, fractions: Sequence[float] = TRANSFER_FRACTIONS,
-                   model_type: str = "fnn", strategies: Sequence[str] = ("adapter", "film", "heads", "film+heads", "full", "warm", "l2sp"),
+                   model_type: str = "fnn", strategies: Sequence[str] = TRANSFER_STRATEGIES,
                    epochs: int | None = 30, finetune_epochs: int = 30, max_train: int | None = 20000,
                    min_steps: int = 300, seed: int = 0, params: Mapping[str, Any] | None = None,
                    real_raw: Any = None, ensemble: int = 0, ensemble_fraction: float = 0.1, auto_z: float = 1.0,
@@ -617,7 +620,7 @@ def study_transfer(sim: Any, real: Any, *, fractions: Sequence[float] = TRANSFER
 
 
 def study_transfer_width(sims: Mapping[str, Any], real: Any, *, fraction: float = 0.1, model_type: str = "fnn",
-                         strategies: Sequence[str] = ("adapter", "film", "heads", "film+heads", "full", "warm", "l2sp"), epochs: int | None = 30,
+                         strategies: Sequence[str] = TRANSFER_STRATEGIES, epochs: int | None = 30,
                          finetune_epochs: int = 30, max_train: int | None = 20000, min_steps: int = 300,
                          seed: int = 0, params: Mapping[str, Any] | None = None, auto_z: float = 1.0,
                          progress: StudyProgress | None = None, num_threads: int | None = None) -> StudyResult:
