@@ -337,12 +337,15 @@ def finetune(estimator: Any, X: np.ndarray, Y: np.ndarray, *, strategy: str = "a
     return est, summary
 
 
-def block_errors(est: Any, X: np.ndarray, Y: np.ndarray, *, blocks: int = 10) -> np.ndarray:
+def block_errors(est: Any, X: np.ndarray, Y: np.ndarray, *, blocks: int = 10,
+                 min_block_frames: int = 1) -> np.ndarray:
     """(B,) float64 validation loss of ``blocks`` contiguous time blocks of (X, Y): the
     training loss (squared error on normalised targets, rotation entries weighted by the
     pre-training's ``loss_weights``, so that rotation and translation count as in training),
     per block. Their spread is what :func:`select_strategy` uses as the noise of a validation
-    error (frames within a block are strongly correlated; blocks much less)."""
+    error (frames within a block are strongly correlated; blocks much less).
+    ``min_block_frames`` : no block is shorter than this (fewer blocks then, at least one):
+    blocks shorter than the correlation time of the motion are not independent samples."""
     pred = est.predict(X)
     std = np.where(np.asarray(est.output_std_) > 0, np.asarray(est.output_std_), 1.0)
     info = getattr(est, "training_info_", None) or {}
@@ -350,11 +353,11 @@ def block_errors(est: Any, X: np.ndarray, Y: np.ndarray, *, blocks: int = 10) ->
     if w.shape != std.shape:
         w = np.ones(std.shape[0])
     e = ((((pred - np.asarray(Y)) / std) ** 2) * w).mean(axis=1)
-    parts = np.array_split(e, max(1, min(int(blocks), e.size)))
+    parts = np.array_split(e, max(1, min(int(blocks), e.size // max(1, int(min_block_frames)))))
     return np.array([p.mean() for p in parts if p.size])
 
 
-def select_strategy(candidates: dict[str, tuple[np.ndarray, int]], *, z: float = 1.0) -> str:
+def select_strategy(candidates: dict[str, tuple[np.ndarray, int]], *, z: float = 1.0, min_blocks: int = 2) -> str:
     """The documented selection rule of :func:`finetune_auto`.
 
     candidates : strategy -> (block errors (B,) on the real validation split, number of
@@ -363,9 +366,13 @@ def select_strategy(candidates: dict[str, tuple[np.ndarray, int]], *, z: float =
     at most ``best mean + z se`` is "within noise"; of those the one with the fewest trained
     parameters is chosen (ties: lower mean). Fewer parameters fit fewer frames of the real
     robot and are less likely to have overfitted the validation split by chance.
+    With fewer than ``min_blocks`` blocks there is no noise estimate, so no evidence for any
+    trained candidate: the one with the fewest parameters (``none`` when it competes) is kept.
     """
     if not candidates:
         raise ConfigError("no fine-tuning candidates to choose from")
+    if min(len(e) for e, _ in candidates.values()) < int(min_blocks):
+        return min(candidates, key=lambda k: (int(candidates[k][1]), float(np.mean(candidates[k][0]))))
     stats = {k: (float(np.mean(e)), float(np.std(e, ddof=1) / np.sqrt(len(e))) if len(e) > 1 else 0.0, int(n))
              for k, (e, n) in candidates.items()}
     best = min(stats, key=lambda k: stats[k][0])
@@ -387,12 +394,13 @@ class AutoResult(NamedTuple):
 
 def finetune_auto(estimator: Any, X: np.ndarray, Y: np.ndarray, *, X_val: np.ndarray, Y_val: np.ndarray,
                   strategies: tuple[str, ...] = ("adapter", "film", "heads", "film+heads", "full", "warm", "l2sp"),
-                  include_none: bool = True,
-                  z: float = 1.0, **kw: Any) -> AutoResult:
+                  include_none: bool = True, z: float = 1.0, min_block_frames: int = 1,
+                  **kw: Any) -> AutoResult:
     """Fine-tune with each strategy (early stopping on the real validation split) and keep the
     one :func:`select_strategy` picks; ``none`` (no fine-tuning, 0 parameters) competes too
     when ``include_none``. Needs real validation data (ConfigError without). ``kw`` as
-    :func:`finetune` (epochs, lr is per strategy, min_steps, seed ...)."""
+    :func:`finetune` (epochs, lr is per strategy, min_steps, seed ...); ``min_block_frames`` as
+    :func:`block_errors` (e.g. one second of frames)."""
     if X_val is None or Y_val is None or len(X_val) == 0:
         raise ConfigError("automatic strategy choice needs a real validation split (X_val, Y_val)")
     kw.pop("strategy", None)
@@ -401,11 +409,11 @@ def finetune_auto(estimator: Any, X: np.ndarray, Y: np.ndarray, *, X_val: np.nda
     cands: dict[str, tuple[np.ndarray, int]] = {}
     if include_none:
         fitted["none"] = (estimator, None)
-        cands["none"] = (block_errors(estimator, X_val, Y_val), 0)
+        cands["none"] = (block_errors(estimator, X_val, Y_val, min_block_frames=min_block_frames), 0)
     for s in strategies:
         est, summ = finetune(estimator, X, Y, strategy=s, X_val=X_val, Y_val=Y_val, **kw)
         fitted[s] = (est, summ)
-        cands[s] = (block_errors(est, X_val, Y_val), summ.n_trainable)
+        cands[s] = (block_errors(est, X_val, Y_val, min_block_frames=min_block_frames), summ.n_trainable)
     choice = select_strategy(cands, z=z)
     table = {k: {"val_error": float(np.mean(e)), "val_se": float(np.std(e, ddof=1) / np.sqrt(len(e))) if len(e) > 1
                  else 0.0, "n_trainable": n} for k, (e, n) in cands.items()}

@@ -423,6 +423,7 @@ def study_transfer(sim: Any, real: Any, *, fractions: Sequence[float] = TRANSFER
                    epochs: int | None = 30, finetune_epochs: int = 30, max_train: int | None = 20000,
                    min_steps: int = 300, seed: int = 0, params: Mapping[str, Any] | None = None,
                    real_raw: Any = None, ensemble: int = 0, ensemble_fraction: float = 0.1, auto_z: float = 1.0,
+                   auto_min_block_s: float = 1.0,
                    fraction_mode: str = "per-episode", val_tail: float = 0.2,
                    pretrained: TrainedModel | None = None, scratch_params: Mapping[str, Any] | None = None,
                    progress: StudyProgress | None = None, num_threads: int | None = None) -> StudyResult:
@@ -443,7 +444,9 @@ def study_transfer(sim: Any, real: Any, *, fractions: Sequence[float] = TRANSFER
     strategies : fine-tuning strategies compared with training from scratch; with more than
         one, a ``fine-tuned (auto)`` row per fraction applies
         :func:`softsense.learn.finetune.select_strategy` (``auto_z``) to them and to "no
-        fine-tuning" on that fraction's real validation frames (no extra training)
+        fine-tuning" on that fraction's real validation frames (no extra training), in blocks of
+        at least ``auto_min_block_s`` seconds (the actuation's knots are 0.4-1.5 s apart:
+        shorter blocks are not independent); with fewer than two blocks "none" is kept
     epochs : pre-training / from-scratch epochs; finetune_epochs : fine-tuning epochs
     params : further hyper-parameters of the pre-trained and the from-scratch models
     min_steps : every model trained on a fraction of the real data (from scratch or fine-tuned)
@@ -490,6 +493,9 @@ def study_transfer(sim: Any, real: Any, *, fractions: Sequence[float] = TRANSFER
     if fraction_mode == "sequential" and not 0.0 < float(val_tail) < 1.0:
         raise ConfigError(f"val_tail must be in (0, 1), got {val_tail}")
     pool = _pooled_real(rtr, rva) if fraction_mode == "sequential" else None
+    dt = np.diff(rtr.t)
+    dt = dt[(dt > 0) & np.isfinite(dt)]
+    mbf = max(1, int(round(float(auto_min_block_s) / float(np.median(dt))))) if dt.size else 1
 
     def real_subset(f):
         """x, y, xv, yv (None without validation), n frames used (train + validation)."""
@@ -551,14 +557,14 @@ def study_transfer(sim: Any, real: Any, *, fractions: Sequence[float] = TRANSFER
         fitted: dict[str, Any] = {"none": pre.estimator}
         auto_f = auto and xv is not None
         if auto_f:
-            cands["none"] = (block_errors(pre.estimator, xv, yv), 0)
+            cands["none"] = (block_errors(pre.estimator, xv, yv, min_block_frames=mbf), 0)
         for s in strategies:
             _tick(progress, f"fine-tune ({s}), {f:g} of the real data", done, total)
             ft, summ = finetune(pre.estimator, x, y, strategy=s, X_val=xv, Y_val=yv, **ft_kw(x))
             done += 1
             fitted[s] = ft
             if auto_f:
-                cands[s] = (block_errors(ft, xv, yv), summ.n_trainable)
+                cands[s] = (block_errors(ft, xv, yv, min_block_frames=mbf), summ.n_trainable)
             record(f"fine-tuned ({s})", f, n_used, ft, {"method": f"finetune-{s}", "fraction": f,
                                                               "finetune_epochs": summ.epochs},
                    extra={"n_trainable": summ.n_trainable})
@@ -578,7 +584,8 @@ def study_transfer(sim: Any, real: Any, *, fractions: Sequence[float] = TRANSFER
                  f"validation part; n_real_frames counts both"]
     if auto:
         notes.append(f"auto: the strategy (or none) with the fewest trained parameters whose mean validation error "
-                     f"(10 time blocks) is within {auto_z:g} standard error of the best")
+                     f"(10 time blocks, each at least {auto_min_block_s:g} s) is within {auto_z:g} standard error "
+                     f"of the best; with fewer than 2 blocks: none")
     if n_ens:
         from softsense.learn.ensemble import Ensemble
 
@@ -613,6 +620,7 @@ def study_transfer(sim: Any, real: Any, *, fractions: Sequence[float] = TRANSFER
               "strategies": list(strategies), "epochs": epochs, "finetune_epochs": finetune_epochs,
               "max_train": max_train, "min_steps": min_steps, "seed": seed, "params": dict(params or {}),
               "ensemble": n_ens, "ensemble_fraction": ensemble_fraction, "auto_z": auto_z,
+              "auto_min_block_s": auto_min_block_s,
               "fraction_mode": fraction_mode, "val_tail": val_tail,
               "scratch_params": dict(params if scratch_params is None else scratch_params or {}),
               "pretrained_given": pretrained is not None}

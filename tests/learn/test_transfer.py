@@ -217,3 +217,30 @@ def test_transfer_study_sequential_mode(tmp_path):
     assert rows[("from scratch", 0.25)]["n_real_frames"] < rows[("from scratch", 1.0)]["n_real_frames"]
     with pytest.raises(ConfigError):
         study_transfer(sim, real, fractions=(0.5,), fraction_mode="random")
+
+
+def test_selection_without_a_noise_estimate_keeps_the_pretrained_model():
+    """One validation block (too short a validation split): no trained candidate can be
+    shown better than the pre-trained model, however low its single error."""
+    one = {"none": (np.array([1.0]), 0), "warm": (np.array([0.01]), 6662)}
+    assert select_strategy(one) == "none"
+    assert select_strategy({"warm": (np.array([0.01]), 6662), "heads": (np.array([0.5]), 612)}) == "heads"
+    many = {"none": (np.full(5, 1.0), 0), "warm": (np.full(5, 0.01) + 1e-3 * np.arange(5), 6662)}
+    assert select_strategy(many) == "warm"
+
+
+def test_block_errors_respect_a_minimum_block_length():
+    from softsense.learn.finetune import block_errors
+
+    class Const:
+        output_std_ = np.ones(2)
+        training_info_ = {}
+
+        def predict(self, x):
+            return np.zeros((len(x), 2))
+
+    y = np.arange(250, dtype=np.float64)[:, None] * np.ones(2)
+    assert block_errors(Const(), np.zeros(250), y).size == 10
+    assert block_errors(Const(), np.zeros(250), y, min_block_frames=100).size == 2
+    b = block_errors(Const(), np.zeros(250), y, min_block_frames=1000)
+    assert b.size == 1 and np.isclose(b[0], np.mean(np.arange(250.0) ** 2))
