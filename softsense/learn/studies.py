@@ -845,7 +845,7 @@ def randomized_transfer_data(robot: str = "joint", *, episodes: int = 12, durati
                              calibrated: bool = True, with_sim: bool = True, with_real: bool = True,
                              rest_s: float = 3.0, window: int = 10, grid: Sequence[int] = (5, 5),
                              ranges: str | Path | None = None, match_drive: bool | None = None,
-                             reality: Sequence[float] | None = None,
+                             reality_q: Sequence[float] | None = None,
                              progress: Callable[[str], None] | None = None) -> TransferData:
     """Simulated pre-training data over randomised builds and a "real" build near the range edges.
 
@@ -859,7 +859,7 @@ def randomized_transfer_data(robot: str = "joint", *, episodes: int = 12, durati
     real : the reality (:func:`reality_quantiles` of the same ranges at width 1), seed
     ``seed + 1000``: ``real_episodes`` train episodes of ``real_duration_s`` and one test
     episode of ``test_duration_s``; calibrated from one rest recording of that build.
-    reality : (P,) quantiles of the reality's build, one per range (default
+    reality_q : (P,) quantiles of the reality's build, one per range (default
     :func:`reality_quantiles`; e.g. ``1 - reality_quantiles(P)`` for the opposite corner)
     match_drive : drive the reality to the nominal build's deflections rather than its
     pressures (:func:`match_peak_drive`: its maximum pressure set so that one module at it
@@ -913,7 +913,7 @@ def randomized_transfer_data(robot: str = "joint", *, episodes: int = 12, durati
             (caps if seq == "train" else test).append(cap)
         sim = make_ds(caps, test, f"simulated {robot}, randomisation width {width}")
     if with_real:
-        q = reality_quantiles(len(rnd1.ranges)) if reality is None else np.asarray(reality, np.float64)
+        q = reality_quantiles(len(rnd1.ranges)) if reality_q is None else np.asarray(reality_q, np.float64)
         cfg, reality = episode_config(base, rnd1, seed + 1000, 0, "train", quantiles=q)
         if match:
             say(f"matching the reality's drive to a peak marker rise of {target * 1e3:.2f} mm")
