@@ -244,3 +244,16 @@ def test_block_errors_respect_a_minimum_block_length():
     assert block_errors(Const(), np.zeros(250), y, min_block_frames=100).size == 2
     b = block_errors(Const(), np.zeros(250), y, min_block_frames=1000)
     assert b.size == 1 and np.isclose(b[0], np.mean(np.arange(250.0) ** 2))
+
+
+def test_the_reality_can_be_put_at_given_quantiles():
+    from softsense.learn.studies import randomized_transfer_data, reality_quantiles
+    from softsense.synth.randomize import load_randomization
+
+    n = len(load_randomization("joint").ranges)
+    q = 1.0 - reality_quantiles(n)
+    td = randomized_transfer_data("joint", with_sim=False, real_episodes=1, real_duration_s=1.0,
+                                  test_duration_s=1.0, rest_s=0.2, reality_q=q)
+    us = [v["u"] for v in td.reality["drawn"].values()]
+    np.testing.assert_allclose(us, q)
+    assert td.real is not None and td.real_raw is not None
