@@ -341,8 +341,8 @@ def configure_study(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--real-duration", type=float, default=20.0, help="--simulate: seconds per real episode")
     p.add_argument("--test-duration", type=float, default=30.0, help="--simulate: seconds of the real test episode")
     p.add_argument("--fractions", nargs="+", type=float, default=[0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0])
-    p.add_argument("--strategies", nargs="+", default=["adapter", "film", "heads", "film+heads", "full", "warm"],
-                   choices=("full", "heads", "adapter", "film", "film+heads", "warm"))
+    p.add_argument("--strategies", nargs="+", default=list(_STRATEGIES[:-1]), choices=_STRATEGIES,
+                   help=f"fine-tuning strategies compared (default all but l2sp; choices {', '.join(_STRATEGIES)})")
     p.add_argument("--finetune-epochs", type=int, default=30)
     p.add_argument("--min-steps", type=int, default=300,
                    help="optimiser steps at least, for models trained on small fractions (default 300)")
@@ -350,18 +350,58 @@ def configure_study(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--ensemble-fraction", type=float, default=0.1)
     p.add_argument("--auto-z", type=float, default=1.0,
                    help="automatic strategy choice: 'within noise' = within this many standard errors (default 1)")
+    p.add_argument("--auto-min-block-s", type=float, default=1.0,
+                   help="automatic strategy choice: validation blocks of at least this many seconds (default 1)")
+    p.add_argument("--fraction-mode", default="per-episode", choices=("per-episode", "sequential"),
+                   help="how a fraction of the real data is cut: a prefix of every training episode (per-episode), "
+                        "or the first part of the pooled recording with its validation share inside (sequential: "
+                        "issue #12's '16 s of 4 x 40 s')")
+    p.add_argument("--val-tail", type=float, default=0.2,
+                   help="--fraction-mode sequential: validation share of each piece (default 0.2)")
+    p.add_argument("--test-episodes", type=int, default=1,
+                   help="--simulate: held-out randomised builds for the pre-trained model's own test (default 1)")
+    p.add_argument("--pretrained", metavar="MODEL_DIR",
+                   help="an already pre-trained model directory (softsense train on the --sim-data) instead of "
+                        "pre-training inside the study")
+    p.add_argument("--scratch-params", nargs="+", default=None, metavar="KEY=VALUE",
+                   help="hyper-parameters of the from-scratch models (default: the pre-training's), e.g. hidden=50")
     _study_common(p)
     p = sub.add_parser("transfer-width", help="randomisation width vs transfer error")
     p.add_argument("--sim", nargs="+", required=True, metavar="LABEL=DATA.h5",
                    help="pre-training datasets, one per randomisation width (e.g. none=a.h5 1=b.h5 2=c.h5)")
     p.add_argument("--real-data", required=True, metavar="DATA.h5")
     p.add_argument("--fraction", type=float, default=0.1)
-    p.add_argument("--strategies", nargs="+", default=["adapter", "film", "heads", "film+heads", "full", "warm"],
-                   choices=("full", "heads", "adapter", "film", "film+heads", "warm"))
+    p.add_argument("--strategies", nargs="+", default=list(_STRATEGIES[:-1]), choices=_STRATEGIES,
+                   help=f"fine-tuning strategies compared (default all but l2sp; choices {', '.join(_STRATEGIES)})")
     p.add_argument("--finetune-epochs", type=int, default=30)
     p.add_argument("--min-steps", type=int, default=300)
     p.add_argument("--auto-z", type=float, default=1.0)
     _study_common(p)
+
+
+#: fine-tuning strategies (softsense.learn.finetune.STRATEGIES; a literal so that building the
+#: parser imports no torch: tests/cli checks the two agree)
+_STRATEGIES = ("full", "heads", "adapter", "film", "film+heads", "warm", "l2sp")
+
+
+def _kv_params(items: list[str] | None) -> dict[str, Any] | None:
+    """``["hidden=50", "lr=1e-3"]`` -> ``{"hidden": 50, "lr": 0.001}`` (numbers parsed, else str)."""
+    if items is None:
+        return None
+    out: dict[str, Any] = {}
+    for item in items:
+        k, sep, v = item.partition("=")
+        if not sep or not k.strip():
+            raise ConfigError(f"--scratch-params expects KEY=VALUE, got {item!r}")
+        for conv in (int, float):
+            try:
+                out[k.strip()] = conv(v)
+                break
+            except ValueError:
+                continue
+        else:
+            out[k.strip()] = v
+    return out
 
 
 def _save_transfer_data(td: Any, out: Path) -> None:
@@ -416,6 +456,7 @@ def run_study(args: argparse.Namespace) -> int:
                         raise ConfigError(f"--randomize-width must be a number or 'none', got {w!r}") from None
                     td = studies.randomized_transfer_data(
                         args.robot, episodes=args.episodes, duration_s=args.duration, seed=args.seed, width=width,
+                        test_episodes=args.test_episodes,
                         real_episodes=args.real_episodes, real_duration_s=args.real_duration,
                         test_duration_s=args.test_duration)
                     sim, real, raw = td.sim, td.real, td.real_raw
@@ -425,11 +466,20 @@ def run_study(args: argparse.Namespace) -> int:
                 sim, real = args.sim_data, args.real_data
             else:
                 raise ConfigError("give --sim-data and --real-data (or --simulate)")
+            pre = None
+            if args.pretrained:
+                from softsense.learn.modeldir import load_model
+
+                est = load_model(args.pretrained)
+                pre = studies.TrainedModel(est, dict(est.model_info_))
             st = studies.study_transfer(sim, real, fractions=args.fractions, real_raw=raw,
                                         model_type=args.model, strategies=args.strategies,
                                         finetune_epochs=args.finetune_epochs, min_steps=args.min_steps,
                                         ensemble=args.ensemble, ensemble_fraction=args.ensemble_fraction,
-                                        auto_z=args.auto_z, progress=cb, **common)
+                                        auto_z=args.auto_z, auto_min_block_s=args.auto_min_block_s,
+                                        fraction_mode=args.fraction_mode, val_tail=args.val_tail,
+                                        pretrained=pre, scratch_params=_kv_params(args.scratch_params),
+                                        progress=cb, **common)
         elif args.study == "transfer-width":
             sims = {}
             for item in args.sim:
@@ -461,11 +511,15 @@ def configure_finetune(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--fraction", type=float, default=1.0,
                         help="use this fraction of the training frames (a prefix of each episode; default 1)")
     parser.add_argument("--strategy", default="adapter",
-                        choices=("full", "heads", "adapter", "film", "film+heads", "warm", "auto"),
+                        choices=(*_STRATEGIES, "auto"),
                         help="fine-tuning strategy (softsense.learn.finetune); auto: each of adapter, film, heads, "
-                             "film+heads, full, warm and 'none', chosen on the validation split by the documented rule")
+                             "film+heads, full, warm, l2sp and 'none', chosen on the validation split by the "
+                             "documented rule")
     parser.add_argument("--resume", action="store_true",
                         help="continue an interrupted fine-tune from OUT.checkpoint (not with --strategy auto)")
+    parser.add_argument("--auto-min-block-s", type=float, default=1.0,
+                        help="--strategy auto: validation blocks of at least this many seconds (default 1; fewer "
+                             "than 2 blocks keep the pre-trained model)")
     parser.add_argument("--epochs", type=int, default=30)
     parser.add_argument("--lr", type=float, default=None, help="learning rate (default per strategy)")
     parser.add_argument("--min-steps", type=int, default=300,
@@ -518,8 +572,9 @@ def run_finetune(args: argparse.Namespace) -> int:
     xv = None if vidx is None else va.x[vidx]
     yv = None if vidx is None else va.y[vidx]
     if args.strategy == "auto":
+        block = max(1, int(round(args.auto_min_block_s * float(minfo.get("marker_rate") or 100.0))))
         res = finetune_auto(est, tr.x[idx], tr.y[idx], X_val=xv, Y_val=yv, epochs=args.epochs, seed=args.seed,
-                            min_steps=args.min_steps)
+                            min_steps=args.min_steps, min_block_frames=block)
         for k, row in res.table.items():
             log.info("auto: %s val error %.4g +- %.2g (%d parameters)", k, row["val_error"], row["val_se"],
                      row["n_trainable"])

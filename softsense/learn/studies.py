@@ -545,7 +545,7 @@ def study_transfer(sim: Any, real: Any, *, fractions: Sequence[float] = TRANSFER
     for f in fr:
         x, y, xv, yv, n_used = real_subset(f)
         _tick(progress, f"from scratch, {f:g} of the real data", done, total)
-        p = dict(params if scratch_params is None else scratch_params or {})
+        p = dict((params if scratch_params is None else scratch_params) or {})
         batches = math.ceil(x.shape[0] / int(p.get("batch_size", 256)))
         ep = max(int(epochs or 60), math.ceil(min_steps / batches))
         p["patience"] = max(int(p.get("patience", 8)), math.ceil(8 * ep / int(epochs or 60)))
@@ -574,11 +574,11 @@ def study_transfer(sim: Any, real: Any, *, fractions: Sequence[float] = TRANSFER
             record("fine-tuned (auto)", f, n_used, fitted[choice], {"method": "finetune-auto", "fraction": f},
                    extra={"chosen": choice, "n_trainable": cands[choice][1]})
     if pool is None:
-        notes = [f"pre-trained {model_type} on {pre.info['training']['n_train']} simulated frames; real training "
+        notes = [f"pre-trained {model_type} on {pre.info.get('training', {}).get('n_train', 'its')} simulated frames; real training "
                  f"split has {rtr.x.shape[0]} frames (fractions are prefixes of each real episode; the real "
                  f"validation split, {rva.x.shape[0]} frames, is cut to the same fraction)"]
     else:
-        notes = [f"pre-trained {model_type} on {pre.info['training']['n_train']} simulated frames; the real "
+        notes = [f"pre-trained {model_type} on {pre.info.get('training', {}).get('n_train', 'its')} simulated frames; the real "
                  f"train and validation episodes pooled in order, {pool.x.shape[0]} frames; a fraction is the "
                  f"first part of that recording time, its pieces' last {val_tail:g} (after a one-window gap) the "
                  f"validation part; n_real_frames counts both"]
@@ -622,7 +622,7 @@ def study_transfer(sim: Any, real: Any, *, fractions: Sequence[float] = TRANSFER
               "ensemble": n_ens, "ensemble_fraction": ensemble_fraction, "auto_z": auto_z,
               "auto_min_block_s": auto_min_block_s,
               "fraction_mode": fraction_mode, "val_tail": val_tail,
-              "scratch_params": dict(params if scratch_params is None else scratch_params or {}),
+              "scratch_params": dict((params if scratch_params is None else scratch_params) or {}),
               "pretrained_given": pretrained is not None}
     return StudyResult("transfer", _cols(rows, ["method", "fraction", "n_real_frames"]), rows, results, config, notes)
 
@@ -758,18 +758,12 @@ def reality_quantiles(n: int, *, quantile: float = REALITY_QUANTILE, seed: int =
 
 def simulated_rest_counts(config: Mapping[str, Any], *, duration_s: float = 3.0, seed: int | None = 0) -> np.ndarray:
     """(T, C) float64 counts of a rest recording (zero pressure, no payload) of the build
-    ``config`` at the sensor rate, with ADC noise (``seed``; None = noiseless)."""
-    from softsense.optics.layout import ldr_model_from_layout
-    from softsense.optics.ldr import simulate_sensors
-    from softsense.robots import robot_from_config
-    from softsense.synth.episode import static_response
+    ``config`` at the sensor rate, with ADC noise (``seed``; None = noiseless): the one
+    simulation of a rest recording, :func:`softsense.synth.rest.rest_recording`, which
+    ``simulate --randomize`` also records per episode."""
+    from softsense.synth.rest import rest_recording
 
-    rb = robot_from_config(config)
-    st = static_response(rb, np.zeros((1, rb.n_chambers)))
-    rate = float(rb.episode["sensor_rate_hz"])
-    n = max(2, int(round(duration_s * rate)))
-    tr = simulate_sensors(ldr_model_from_layout(rb.sensors), np.repeat(st.lux, n, axis=0), rate, rate, seed=seed)
-    return np.asarray(tr.counts[:n], dtype=np.float64)
+    return rest_recording(config, duration_s=duration_s, seed=seed)
 
 
 def peak_marker_rise(config: Mapping[str, Any], pressure_pa: float, *, chambers: Sequence[int] = (0,),

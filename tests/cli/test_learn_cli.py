@@ -131,3 +131,34 @@ def test_study_ldrs_cli(files, tmp_path, capsys):
     assert (out / "ldrs.png").is_file() and (out / "ldrs_hist.png").is_file()
     assert "ldrs_hist.png" in (out / "study.md").read_text()
     assert cli.main(["study", "transfer", "--out", str(tmp_path / "t")]) == 2
+
+
+def test_strategy_choices_are_the_library_ones():
+    from softsense.learn.commands import _STRATEGIES, _kv_params
+    from softsense.learn.finetune import STRATEGIES
+
+    assert _STRATEGIES == STRATEGIES
+    assert _kv_params(["hidden=50", "lr=1e-3", "act=tanh"]) == {"hidden": 50, "lr": 1e-3, "act": "tanh"}
+    assert _kv_params(None) is None
+
+
+def test_study_transfer_flags_parse():
+    """The issue's scenario flags reach the study's arguments; a bad KEY=VALUE is a ConfigError."""
+    import argparse
+
+    import pytest
+
+    from softsense.errors import ConfigError
+    from softsense.learn.commands import _kv_params, configure_study
+
+    ap = argparse.ArgumentParser()
+    configure_study(ap)
+    a = ap.parse_args(["transfer", "--sim-data", "s.h5", "--real-data", "r.h5", "--fraction-mode", "sequential",
+                       "--val-tail", "0.25", "--strategies", "l2sp", "warm", "--scratch-params", "hidden=50",
+                       "--auto-min-block-s", "2", "--pretrained", "m", "--out", "o"])
+    assert (a.fraction_mode, a.val_tail, a.strategies, a.scratch_params, a.auto_min_block_s, a.pretrained) == \
+        ("sequential", 0.25, ["l2sp", "warm"], ["hidden=50"], 2.0, "m")
+    with pytest.raises(SystemExit):
+        ap.parse_args(["transfer", "--fraction-mode", "random", "--out", "o"])
+    with pytest.raises(ConfigError, match="KEY=VALUE"):
+        _kv_params(["hidden"])

@@ -142,3 +142,21 @@ def test_simulated_transfer_datasets_wiring(monkeypatch):
         assert ds.split_sizes()["test"] > 0 and ds.split_sizes()["train"] > 0
     # the shift is visible in the raw counts of the same motion
     assert not np.allclose(sim.arrays("test").x.mean(), real.arrays("test").x.mean(), rtol=1e-3)
+
+
+def test_study_transfer_from_a_saved_pretrained_model_dir(tmp_path):
+    """`study transfer --pretrained DIR`: a model directory (as `softsense train` writes it) stands
+    in for the study's own pre-training and gives the same zero-shot row."""
+    from softsense.learn.modeldir import load_model, save_model
+    from softsense.learn.studies import TrainedModel
+
+    sim = _ds("joint", n=3, dur=2.0)
+    real = _ds("joint", n=2, dur=2.0, gain=GAIN, offset=OFFSET)
+    pre = fit_on_dataset(sim, "fnn", epochs=3, seed=0)
+    save_model(pre.estimator, tmp_path / "m", info=pre.info, onnx=None)
+    est = load_model(tmp_path / "m")
+    kw = dict(fractions=(1.0,), model_type="fnn", strategies=("heads",), epochs=3, finetune_epochs=2)
+    a = study_transfer(sim, real, pretrained=pre, **kw)
+    b = study_transfer(sim, real, pretrained=TrainedModel(est, dict(est.model_info_)), **kw)
+    assert a.rows[0]["method"] == b.rows[0]["method"] == "pretrained (no adaptation)"
+    assert abs(a.rows[0]["geodesic_deg mean"] - b.rows[0]["geodesic_deg mean"]) < 1e-6
