@@ -11,8 +11,9 @@ out with ``git archive`` into a temporary folder and run from there with the sam
 * ``simulate``: single-process real-time factor (robot seconds / wall seconds of the whole
   ``softsense simulate ROBOT --duration S`` process: start-up, mechanics, optics, electronics,
   virtual Vicon, writing the Nexus CSV) for 60 s and 300 s joint episodes and a 30 s membrane
-  episode, after one warm-up run that fills the numba and optics-table caches (each tree has its
-  own cache folders, made fresh for this run);
+  episode, after one warm-up run per robot as long as its first measured run (another seed),
+  which fills the numba and optics-table caches (each tree has its own cache folders, made fresh
+  for this run; kernels that only some frames need compile on first use);
 * ``capture_io``: ``bench/capture_io.py --minutes 10 --old BASELINE`` (write and read MB/s of a
   10-minute capture, both revisions' Nexus writer/reader, same bytes checked), run once;
 * ``latency``: ``bench/learn_speed.py --sections latency`` of each tree (batch-1 p50/p99 of the
@@ -105,8 +106,8 @@ def simulate(tree: Path, env: dict[str, str], work: Path, runs: list[tuple[str, 
     res = {}
     warmed = set()
     for robot, dur in runs:
-        if robot not in warmed:
-            _, p = _run([sys.executable, "-m", "softsense.cli", "simulate", robot, "--duration", "1",
+        if robot not in warmed:  # as long as the first measured run: every kernel compiled and cached
+            _, p = _run([sys.executable, "-m", "softsense.cli", "simulate", robot, "--duration", f"{min(dur, 60.0):g}",
                          "--seed", "99", "--out", str(work / f"warm_{robot}")], env, work)
             if p.returncode:
                 res[f"{robot}_{dur:g}s"] = _fail(p)
@@ -154,13 +155,15 @@ def _pick_latency(d: dict) -> dict:
 
 
 def _pick_live(d: dict) -> dict:
+    """End-to-end latency per model from live_latency's ``runs`` (both revisions' layouts)."""
     out = {}
-    for k, v in d.items():
-        if isinstance(v, dict):
-            keep = {kk: vv for kk, vv in v.items() if any(s in kk for s in ("p50", "p99", "dropped", "backend"))}
-            if keep:
-                out[k] = keep
-    return out or d
+    for run in d.get("runs", []) if isinstance(d.get("runs"), list) else []:
+        lat = run.get("latency", {})
+        out[str(run.get("model", "?")).split(" ")[0]] = {
+            "p50_ms": lat.get("p50_ms"), "p99_ms": lat.get("p99_ms"), "max_ms": lat.get("max_ms"),
+            "missing_predictions": run.get("missing_predictions"),
+            "device_dropped_frames": run.get("device_dropped_frames"), "backend": run.get("live_backend")}
+    return out or {k: v for k, v in d.items() if k == "error"} or d
 
 
 def measure(tree: Path, cache: Path, sections: set[str], args) -> dict:
