@@ -141,7 +141,9 @@ def run_one(name: str, duration: float, tmp: Path, realtime: bool, warmup_s: flo
         + (["--realtime"] if realtime else [])
     backend_line = None
     live = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env=dict(os.environ, PYTHONUNBUFFERED="1"))
+                            env=dict(os.environ, PYTHONUNBUFFERED="1"),
+                            # SIGINT stops live below; a background shell may have left it ignored
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         for line in live.stdout:
             if line.startswith("live: backend"):
@@ -159,7 +161,11 @@ def run_one(name: str, duration: float, tmp: Path, realtime: bool, warmup_s: flo
         time.sleep(0.3)  # let the last predictions arrive
     finally:
         live.send_signal(signal.SIGINT)
-        out, err = live.communicate(timeout=30)
+        try:
+            out, err = live.communicate(timeout=30)
+        except subprocess.TimeoutExpired:
+            live.kill()
+            out, err = live.communicate()
         stop.set()
         dev.stop()
         dev.close()

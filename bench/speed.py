@@ -41,6 +41,7 @@ import argparse
 import json
 import os
 import re
+import signal
 import subprocess
 import sys
 import tempfile
@@ -63,7 +64,11 @@ def _env(tree: Path, cache: Path) -> dict[str, str]:
 
 def _run(cmd: list[str], env: dict[str, str], cwd: Path, timeout: float = 3600) -> tuple[float, subprocess.CompletedProcess]:
     t = time.perf_counter()
-    p = subprocess.run(cmd, env=env, cwd=cwd, capture_output=True, text=True, timeout=timeout)
+    # SIGINT back to its default in the child: started from a background shell (nohup ... &) it is
+    # ignored, inherited, and Python then installs no KeyboardInterrupt handler, so the live
+    # bench could not stop its `softsense live` with SIGINT
+    p = subprocess.run(cmd, env=env, cwd=cwd, capture_output=True, text=True, timeout=timeout,
+                       preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     return time.perf_counter() - t, p
 
 
