@@ -3,7 +3,9 @@
 Prints one JSON object with, for ``this`` tree and for ``--baseline`` (a git revision, checked
 out with ``git archive`` into a temporary folder and run from there with the same interpreter):
 
-* ``startup``: wall seconds of a fresh ``softsense --help`` (best of 5); the imports that
+* ``startup``: wall seconds of a fresh ``softsense --help`` (best of 5); import-to-first-work,
+  the wall seconds of a fresh process that imports the CLI and ``simulate``'s module, what
+  ``softsense simulate`` does before its handler runs (best of 5); the imports that
   ``softsense simulate joint --duration 0.1`` pays on its way (``python -X importtime``, sum of
   the top-level imports, also those made lazily at first use); that process's wall time on the
   first run after install (empty caches: numba compiles its kernels, the optics tables are built)
@@ -91,6 +93,16 @@ def startup(tree: Path, env: dict[str, str], work: Path) -> dict:
         if p.returncode:
             return _fail(p)
         help_s.append(dt)
+    # import-to-first-work: a fresh process up to the point where `simulate` starts working (the
+    # CLI and the subcommand's module imported, as `softsense simulate` does before its handler)
+    ready = ("import importlib, softsense.cli as c; "
+             "importlib.import_module(c.COMMANDS['simulate'][0].split(':')[0])")
+    ready_s = []
+    for _ in range(5):
+        dt, p = _run([sys.executable, "-c", ready], env, work)
+        if p.returncode:
+            return {"help_s": round(min(help_s), 3), **_fail(p)}
+        ready_s.append(dt)
     cmd = ["-m", "softsense.cli", "simulate", "joint", "--duration", "0.1", "--seed", "1"]
     # first run: this tree's caches are empty (numba compiles every kernel, optics tables are built)
     cold, p = _run([sys.executable, *cmd, "--out", str(work / "startup_cold")], env, work)
@@ -102,7 +114,8 @@ def startup(tree: Path, env: dict[str, str], work: Path) -> dict:
     top = [m for m in re.finditer(r"import time:\s+(\d+) \|\s+(\d+) \| (\S.*)$", p.stderr, re.M)]
     imports_us = sum(int(m.group(2)) for m in top)
     heavy = sorted(((int(m.group(2)), m.group(3).strip()) for m in top), reverse=True)[:5]
-    return {"help_s": round(min(help_s), 3), "simulate_imports_s": round(imports_us / 1e6, 3),
+    return {"help_s": round(min(help_s), 3), "simulate_import_to_first_work_s": round(min(ready_s), 3),
+            "simulate_imports_s": round(imports_us / 1e6, 3),
             "simulate_0.1s_first_run_s": round(cold, 2), "simulate_0.1s_warm_s": round(dt, 2),
             "heaviest_top_level_imports_s": {name: round(us / 1e6, 3) for us, name in heavy}}
 
