@@ -379,6 +379,11 @@ def evaluate_model(model: Any, dataset: Any, split: str = "test", *, channels: S
         use = dchan  # all channels as stored: the model must have exactly this list, same order
     x = _data.select_channels(arr.x, dchan, use)
     _data.check_model_dataset(est, minfo, ds.info, use)
+    if minfo.get("input_calibration") and (ds.info.provenance or {}).get(_data.REST_CALIBRATION_KEY):
+        raise LayoutMismatchError(
+            f"{ds.path}: the dataset's counts are already rest-calibrated (provenance.rest_calibration) and the "
+            "model calibrates its raw inputs itself (input_calibration): the counts would be calibrated twice; "
+            "build the dataset with `softsense dataset --rest-calibrate off`")
     if all(k in minfo for k in ("channels", "window", "sensor_rate", "robot")):
         from softsense.modelfile import check_compatible
 

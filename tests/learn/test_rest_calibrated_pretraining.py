@@ -202,3 +202,20 @@ def test_resumed_run_keeps_episodes_only_with_their_rest_levels(run, tmp_path):
     recs = simulate_to_files("joint", duration=1.0, seed=3, out=out, episodes=2, randomize="")
     assert [bool(r.get("skipped")) for r in recs] == [False, True]
     assert json.loads(side.read_text())["metadata"]["rest_levels"] == before
+
+
+def test_evaluate_refuses_to_calibrate_twice(run, capsys):
+    """A calibrate-input model on a rest-calibrated dataset would calibrate the counts twice:
+    one line, exit 2; on the raw dataset of the same captures it evaluates."""
+    root, rb = run["root"], run["robot"]
+    minfo = json.loads((root / "model" / "model.json").read_text())
+    cfg, _ = episode_config(dict(rb.config), load_randomization(rb), 98, 0, "train")
+    log = _write_log(root / "real_rest2.log", minfo["channels"], rest_recording(cfg, duration_s=3.0, seed=5))
+    _run("calibrate-input", root / "model", "--rest", log, "--out", root / "model_cal2")
+    capsys.readouterr()
+    assert cli.main(["evaluate", str(root / "model_cal2"), str(root / "sim.h5")]) == 2
+    err = capsys.readouterr().err
+    assert "calibrated twice" in err and len(err.strip().splitlines()) == 1
+    _run("dataset", *run["caps"], "--robot", "joint", "--val-fraction", 0.5, "--rest-calibrate", "off",
+         "--out", root / "sim_raw.h5")
+    assert cli.main(["evaluate", str(root / "model_cal2"), str(root / "sim_raw.h5")]) == 0
