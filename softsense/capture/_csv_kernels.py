@@ -138,6 +138,21 @@ def _is_ws(b):
 
 
 @_jit
+def _digit_run(buf, i, b, m, nd, ok):
+    """Decimal digits buf[i:...] (stopping at b or a non-digit) appended to the mantissa m
+    (significant digits: leading zeros skipped, nd counted, ok cleared past 19) -> (i, m, nd, ok)."""
+    while i < b and 48 <= buf[i] <= 57:
+        if m != 0 or buf[i] != 48:
+            if nd < 19:
+                m = m * np.uint64(10) + np.uint64(buf[i] - 48)
+                nd += 1
+            else:
+                ok = False
+        i += 1
+    return i, m, nd, ok
+
+
+@_jit
 def parse_rows(buf, starts, ends, ncols, out, status):
     """Parse the rows ``buf[starts[r]:ends[r]]`` as ``ncols`` comma-separated cells into ``out``.
 
@@ -184,29 +199,16 @@ def parse_rows(buf, starts, ends, ncols, out, status):
                 m = np.uint64(0)
                 nd = 0
                 e10 = 0
-                seen = 0
                 ok = True
-                while i < b and 48 <= buf[i] <= 57:
-                    seen += 1
-                    if m != 0 or buf[i] != 48:
-                        if nd < 19:
-                            m = m * np.uint64(10) + np.uint64(buf[i] - 48)
-                            nd += 1
-                        else:
-                            ok = False
-                    i += 1
+                i0 = i
+                i, m, nd, ok = _digit_run(buf, i, b, m, nd, ok)
+                seen = i - i0
                 if i < b and buf[i] == 46:
                     i += 1
-                    while i < b and 48 <= buf[i] <= 57:
-                        seen += 1
-                        if m != 0 or buf[i] != 48:
-                            if nd < 19:
-                                m = m * np.uint64(10) + np.uint64(buf[i] - 48)
-                                nd += 1
-                            else:
-                                ok = False
-                        e10 -= 1
-                        i += 1
+                    i0 = i
+                    i, m, nd, ok = _digit_run(buf, i, b, m, nd, ok)
+                    seen += i - i0
+                    e10 -= i - i0
                 if seen == 0:
                     ok = False
                 if ok and i < b and (buf[i] == 101 or buf[i] == 69):

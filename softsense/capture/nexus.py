@@ -363,25 +363,19 @@ def _parse_block_kernel(kern, path: Path, lines: _Lines, start: int, end: int, n
         kern.parse_rows(lines.buf, lines.starts[start + c0:start + c1], lines.ends[start + c0:start + c1],
                         ncols, out[c0:c1], status[c0:c1])
     wide = np.flatnonzero(status[:, 0] == 3)
-    slow = np.argwhere(status == 1)
-    if wide.size and (not slow.size or wide[0] <= slow[0, 0]):
-        r = int(wide[0])
-        cells = lines[start + r].split(",")
-        raise FormatError(path, f"{title}: mismatched column count ({len(cells)} cells, extra cells not empty)",
-                          line=start + r + 1, expected=f"{ncols} cells")
-    for r, c in slow:
+    first_wide = int(wide[0]) if wide.size else nrows
+    for r, c in np.argwhere(status[:first_wide] == 1):  # row-major: errors in file order
         r, c = int(r), int(c)
-        if wide.size and r >= wide[0]:
-            r = int(wide[0])
-            cells = lines[start + r].split(",")
-            raise FormatError(path, f"{title}: mismatched column count ({len(cells)} cells, extra cells not empty)",
-                              line=start + r + 1, expected=f"{ncols} cells")
         cell = lines[start + r].split(",")[c].strip()  # str.strip: also non-ASCII white space
         try:
             out[r, c] = float(cell) if cell else np.nan
         except ValueError:
             raise FormatError(path, f"non-numeric cell {cell[:30]!r} in column {c + 1}", line=start + r + 1,
                               expected="a number or an empty cell") from None
+    if wide.size:
+        cells = lines[start + first_wide].split(",")
+        raise FormatError(path, f"{title}: mismatched column count ({len(cells)} cells, extra cells not empty)",
+                          line=start + first_wide + 1, expected=f"{ncols} cells")
     return out
 
 
