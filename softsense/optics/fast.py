@@ -228,6 +228,19 @@ def _frame_inputs(fo: FastOptics, meshes: Sequence[ChamberMesh],
     return V, np.stack(poses)
 
 
+def _kernels_for(backend: str):
+    """The numba kernel module for ``backend`` ("numba", or "auto" unless numba is switched off),
+    None for the numpy path; ConfigError for an unknown backend or "numba" without numba."""
+    if backend not in BACKENDS:
+        raise ConfigError(f"unknown backend {backend!r}; known: {list(BACKENDS)}")
+    if backend == "numba" or (backend == "auto" and not numba_disabled()):
+        kn = _numba_kernels()
+        if kn is None and backend == "numba":
+            raise ConfigError("backend='numba' needs numba (pip install numba)")
+        return kn
+    return None
+
+
 def fast_frame_irradiance(fo: FastOptics, meshes: Sequence[ChamberMesh], body_poses: Mapping[str, np.ndarray], *,
                           engine: str | RayEngine = "open3d", timings: dict | None = None,
                           backend: str = "auto") -> Irradiance:
@@ -252,13 +265,7 @@ def fast_frame_irradiance(fo: FastOptics, meshes: Sequence[ChamberMesh], body_po
     kernels, inside plan.
     """
     t0 = time.perf_counter()
-    if backend not in BACKENDS:
-        raise ConfigError(f"unknown backend {backend!r}; known: {list(BACKENDS)}")
-    kn = None
-    if backend == "numba" or (backend == "auto" and not numba_disabled()):
-        kn = _numba_kernels()
-        if kn is None and backend == "numba":
-            raise ConfigError("backend='numba' needs numba (pip install numba)")
+    kn = _kernels_for(backend)
     V, Tb = _frame_inputs(fo, meshes, body_poses)
     if kn is not None:
         return _frame_numba(kn, fo, V, Tb, engine, timings, t0)
@@ -287,13 +294,7 @@ def fast_direct_batch(fo: FastOptics, vertices: np.ndarray, body_poses: np.ndarr
     if V.ndim != 3 or V.shape[1:] != (sum(fo.n_vertices), 3) or Tb.shape != (len(V), len(fo.bodies), 4, 4):
         raise ConfigError(f"direct batch needs vertices (N, {sum(fo.n_vertices)}, 3) and poses (N, {len(fo.bodies)}, 4, 4), "
                           f"got {V.shape}, {Tb.shape}")
-    if backend not in BACKENDS:
-        raise ConfigError(f"unknown backend {backend!r}; known: {list(BACKENDS)}")
-    kn = None
-    if backend == "numba" or (backend == "auto" and not numba_disabled()):
-        kn = _numba_kernels()
-        if kn is None and backend == "numba":
-            raise ConfigError("backend='numba' needs numba (pip install numba)")
+    kn = _kernels_for(backend)
     n_out = int(fo.rx_valid.sum())
     if kn is None:
         out = np.empty((len(V), n_out))
