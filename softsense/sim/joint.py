@@ -938,6 +938,19 @@ def _k_grad_w(q, P, g, wk):
         _k_grad_tail(q, P, g, wk)
 
 
+def _k_skew(M, a, b, c):
+    """M (3, 3) <- the skew matrix [v]x of v = (a, b, c) (in place)."""
+    M[0, 0] = 0.0
+    M[1, 1] = 0.0
+    M[2, 2] = 0.0
+    M[0, 1] = -c
+    M[0, 2] = b
+    M[1, 0] = c
+    M[1, 2] = -a
+    M[2, 0] = -b
+    M[2, 1] = a
+
+
 def _k_grad_base(q, P, g, wk):
     """The gradient's terms that depend on q[0:6] only (bellows, gravity, push, Prony, Mullins)
     into g[0:6]; returns whether the dynamics terms (:func:`_k_grad_tail`) are on."""
@@ -945,15 +958,7 @@ def _k_grad_base(q, P, g, wk):
     t2 = f0 * f0 + f1 * f1 + f2 * f2
     a, b, cc, be, ga = _k_coeffs(t2)
     W = wk[0:9].reshape((3, 3))
-    W[0, 0] = 0.0
-    W[1, 1] = 0.0
-    W[2, 2] = 0.0
-    W[0, 1] = -f2
-    W[0, 2] = f1
-    W[1, 0] = f2
-    W[1, 2] = -f0
-    W[2, 0] = -f1
-    W[2, 1] = f0
+    _k_skew(W, f0, f1, f2)
     WW = wk[9:18].reshape((3, 3))
     for i in range(3):
         for j in range(3):
@@ -1310,15 +1315,7 @@ def _k_rotjac_w(q, R, Jl, Ji, W):
     """:func:`_k_rotjac` with the skew matrix in W (3, 3) (no allocation)."""
     f0, f1, f2 = q[0], q[1], q[2]
     a, b, cc, be, ga = _k_coeffs(f0 * f0 + f1 * f1 + f2 * f2)
-    W[0, 0] = 0.0
-    W[1, 1] = 0.0
-    W[2, 2] = 0.0
-    W[0, 1] = -f2
-    W[0, 2] = f1
-    W[1, 0] = f2
-    W[1, 2] = -f0
-    W[2, 0] = -f1
-    W[2, 1] = f0
+    _k_skew(W, f0, f1, f2)
     for i in range(3):
         for j in range(3):
             s = 0.0
@@ -1392,15 +1389,7 @@ def _k_mass_w(q, Pm, M, wk):
     for i in range(3):
         rc[i] = R[i, 0] * c[0] + R[i, 1] * c[1] + R[i, 2] * c[2]
     S = wk[60:69].reshape((3, 3))
-    S[0, 0] = 0.0
-    S[1, 1] = 0.0
-    S[2, 2] = 0.0
-    S[0, 1] = -rc[2]
-    S[0, 2] = rc[1]
-    S[1, 0] = rc[2]
-    S[1, 2] = -rc[0]
-    S[2, 0] = -rc[1]
-    S[2, 1] = rc[0]
+    _k_skew(S, rc[0], rc[1], rc[2])
     rr = rc[0] * rc[0] + rc[1] * rc[1] + rc[2] * rc[2]
     T = wk[69:78].reshape((3, 3))  # R Ic R^T + m (|rc|^2 I - rc rc^T)
     U = wk[78:87].reshape((3, 3))
@@ -1760,7 +1749,7 @@ def _fast_kernels() -> dict[str, Any] | None:
     return _FAST
 
 
-_KERNELS = ("_k_coeffs", "_k_norm", "_k_grad_base", "_k_grad_tail", "_k_grad_w", "_k_grad", "_k_grad_hess_w", "_k_grad_hess", "_k_newton",
+_KERNELS = ("_k_skew", "_k_coeffs", "_k_norm", "_k_grad_base", "_k_grad_tail", "_k_grad_w", "_k_grad", "_k_grad_hess_w", "_k_grad_hess", "_k_newton",
             "_k_rotjac_w", "_k_rotjac", "_k_rubber", "_k_mass_w", "_k_mass", "_k_dyn_solve", "_k_rotmat",
             "_k_run_frames")
 
